@@ -1,0 +1,191 @@
+"""`scene.h5`: cameras, posed images, sparse points and the scene's normalisation.
+
+Conventions
+- Poses are world-to-camera, OpenCV/COLMAP axes (x right, y down, z forward): x_cam = R @ x_world + t.
+- Cameras are stored with their model name, size, pinhole intrinsics and distortion coefficients
+  (OpenCV order k1, k2, p1, p2, k3; zeros for PINHOLE). `langsurf colmap` undistorts, so its output is PINHOLE.
+- Image names are paths relative to `image_dir`, which is relative to the folder holding `scene.h5`.
+- Normalisation: x_normalised = (x_world - center) * scale maps the scene into about the unit sphere.
+  Artifacts written for the user stay in world units; the normalisation is for internal thresholds.
+
+HDF5 layout (FORMAT_VERSION 1)
+    attrs     format="langsurf.scene", format_version, image_dir, tool_version, created, inputs, options
+    cameras/  model [K] str, size [K, 2] int32 (width, height), intrinsics [K, 4] f64 (fx, fy, cx, cy),
+              distortion [K, 5] f64
+    images/   name [N] str, camera [N] int32 (index into cameras), R [N, 3, 3] f64, t [N, 3] f64
+    points/   xyz [P, 3] f64, rgb [P, 3] uint8, error [P] f32 (reprojection error in px, NaN if unknown)
+    normalization/  attrs center [3] f64, scale f64
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from langsurf.errors import LangsurfError
+from langsurf.formats.common import atomic_path, open_h5, provenance, read_json_attr, write_attrs
+
+KIND = "langsurf.scene"
+FORMAT_VERSION = 1
+CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+@dataclass
+class Camera:
+    model: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: np.ndarray = field(default_factory=lambda: np.zeros(5))  # [5] k1 k2 p1 p2 k3
+
+    @property
+    def K(self) -> np.ndarray:
+        """[3, 3] intrinsic matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class PosedImage:
+    name: str  # relative to Scene.image_dir
+    camera: int  # index into Scene.cameras
+    R: np.ndarray  # [3, 3] world-to-camera rotation
+    t: np.ndarray  # [3] world-to-camera translation
+
+    @property
+    def center(self) -> np.ndarray:
+        """[3] camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    @property
+    def world_to_camera(self) -> np.ndarray:
+        """[4, 4] world-to-camera matrix."""
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = self.R, self.t
+        return m
+
+
+@dataclass
+class Scene:
+    cameras: list[Camera]
+    images: list[PosedImage]
+    points_xyz: np.ndarray  # [P, 3] f64, world
+    points_rgb: np.ndarray  # [P, 3] uint8
+    points_error: np.ndarray  # [P] f32, px
+    image_dir: str = "images"  # relative to the folder holding scene.h5
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [3]
+    scale: float = 1.0
+    provenance: dict[str, Any] = field(default_factory=dict)  # filled on read: inputs, options, tool_version
+
+    def image_path(self, root: str | os.PathLike, index: int) -> Path:
+        """Path of image `index` for a scene.h5 stored in folder `root`."""
+        return Path(root) / self.image_dir / self.images[index].name
+
+    def validate(self, source: str = "scene") -> None:
+        """Raise LangsurfError if shapes or values are inconsistent."""
+        if not self.cameras:
+            raise LangsurfError(f"{source}: no cameras")
+        if not self.images:
+            raise LangsurfError(f"{source}: no images")
+        for i, cam in enumerate(self.cameras):
+            if cam.model not in CAMERA_MODELS:
+                raise LangsurfError(f"{source}: camera {i} has unknown model {cam.model!r} (known: {', '.join(CAMERA_MODELS)})")
+            if cam.width <= 0 or cam.height <= 0 or not (cam.fx > 0 and cam.fy > 0):
+                raise LangsurfError(f"{source}: camera {i} has a non-positive size or focal length")
+            if np.asarray(cam.distortion).shape != (5,):
+                raise LangsurfError(f"{source}: camera {i} distortion must have 5 coefficients")
+        for img in self.images:
+            if not 0 <= img.camera < len(self.cameras):
+                raise LangsurfError(f"{source}: image {img.name} names camera {img.camera}, which does not exist")
+            if np.asarray(img.R).shape != (3, 3) or np.asarray(img.t).shape != (3,):
+                raise LangsurfError(f"{source}: image {img.name} pose has wrong shapes")
+            if not (np.all(np.isfinite(img.R)) and np.all(np.isfinite(img.t))):
+                raise LangsurfError(f"{source}: image {img.name} pose is not finite")
+            if abs(np.linalg.det(img.R) - 1.0) > 1e-3:
+                raise LangsurfError(f"{source}: image {img.name} rotation is not a rotation (det {np.linalg.det(img.R):.4f})")
+        p = len(self.points_xyz)
+        if self.points_xyz.shape != (p, 3) or self.points_rgb.shape != (p, 3) or self.points_error.shape != (p,):
+            raise LangsurfError(f"{source}: sparse point arrays have inconsistent shapes")
+        if not (self.scale > 0 and np.isfinite(self.scale)):
+            raise LangsurfError(f"{source}: normalisation scale must be positive")
+
+
+def normalization_from_cameras(images: list[PosedImage], points_xyz: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Centre and scale that map the camera centres (as nerfstudio and 3DGS do) into a sphere of radius ~1.
+
+    The radius is 1.1x the largest camera distance from their mean; with one camera, the points decide.
+    """
+    centers = np.stack([img.center for img in images])
+    center = centers.mean(axis=0)
+    radius = 1.1 * float(np.max(np.linalg.norm(centers - center, axis=1)))
+    if radius <= 1e-9 and points_xyz is not None and len(points_xyz):
+        radius = float(np.max(np.linalg.norm(points_xyz - center, axis=1)))
+    return center, 1.0 / max(radius, 1e-9)
+
+
+def write(path: str | os.PathLike, scene: Scene, inputs: dict[str, str] | None = None, options: dict[str, Any] | None = None) -> None:
+    """Validate `scene` and write it atomically to `path`."""
+    scene.validate(str(path))
+    str_dtype = h5py.string_dtype()
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        write_attrs(f, {"format": KIND, "format_version": FORMAT_VERSION, "image_dir": scene.image_dir})
+        write_attrs(f, provenance(inputs, options))
+        g = f.create_group("cameras")
+        g["model"] = np.array([c.model for c in scene.cameras], dtype=str_dtype)
+        g["size"] = np.array([[c.width, c.height] for c in scene.cameras], dtype=np.int32)
+        g["intrinsics"] = np.array([[c.fx, c.fy, c.cx, c.cy] for c in scene.cameras], dtype=np.float64)
+        g["distortion"] = np.array([np.asarray(c.distortion, dtype=np.float64) for c in scene.cameras])
+        g = f.create_group("images")
+        g["name"] = np.array([i.name for i in scene.images], dtype=str_dtype)
+        g["camera"] = np.array([i.camera for i in scene.images], dtype=np.int32)
+        g["R"] = np.array([i.R for i in scene.images], dtype=np.float64)
+        g["t"] = np.array([i.t for i in scene.images], dtype=np.float64)
+        g = f.create_group("points")
+        g["xyz"] = np.asarray(scene.points_xyz, dtype=np.float64).reshape(-1, 3)
+        g["rgb"] = np.asarray(scene.points_rgb, dtype=np.uint8).reshape(-1, 3)
+        g["error"] = np.asarray(scene.points_error, dtype=np.float32).reshape(-1)
+        g = f.create_group("normalization")
+        write_attrs(g, {"center": np.asarray(scene.center, dtype=np.float64), "scale": float(scene.scale)})
+
+
+def read(path: str | os.PathLike) -> Scene:
+    """Read and validate a scene.h5; every problem is a LangsurfError naming the file."""
+    with open_h5(path, KIND, (FORMAT_VERSION,)) as f:
+        cams = f["cameras"]
+        models = [m.decode() if isinstance(m, bytes) else str(m) for m in cams["model"][()]]
+        size, intr, dist = cams["size"][()], cams["intrinsics"][()], cams["distortion"][()]
+        cameras = [
+            Camera(models[k], int(size[k, 0]), int(size[k, 1]), *map(float, intr[k]), distortion=dist[k].copy())
+            for k in range(len(models))
+        ]
+        imgs = f["images"]
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in imgs["name"][()]]
+        cam_idx, R, t = imgs["camera"][()], imgs["R"][()], imgs["t"][()]
+        images = [PosedImage(names[i], int(cam_idx[i]), R[i].copy(), t[i].copy()) for i in range(len(names))]
+        pts = f["points"]
+        norm = f["normalization"].attrs
+        scene = Scene(
+            cameras=cameras,
+            images=images,
+            points_xyz=pts["xyz"][()].reshape(-1, 3),
+            points_rgb=pts["rgb"][()].reshape(-1, 3),
+            points_error=pts["error"][()].reshape(-1),
+            image_dir=str(f.attrs["image_dir"]),
+            center=np.asarray(norm["center"], dtype=np.float64),
+            scale=float(norm["scale"]),
+            provenance={
+                "tool_version": str(f.attrs.get("tool_version", "")),
+                "created": str(f.attrs.get("created", "")),
+                "inputs": read_json_attr(f, "inputs"),
+                "options": read_json_attr(f, "options"),
+            },
+        )
+    scene.validate(str(path))
+    return scene

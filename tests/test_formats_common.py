@@ -1,0 +1,50 @@
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from langsurf.errors import LangsurfError
+from langsurf.formats.common import atomic_path, open_h5
+
+
+def test_atomic_path_keeps_old_file_when_writer_fails(tmp_path: Path) -> None:
+    target = tmp_path / "a.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("crash")
+    assert target.read_text() == "old"
+    assert list(tmp_path.iterdir()) == [target]
+
+
+def test_atomic_path_replaces_on_success(tmp_path: Path) -> None:
+    target = tmp_path / "sub" / "a.txt"
+    with atomic_path(target) as tmp:
+        tmp.write_text("new")
+    assert target.read_text() == "new"
+
+
+def test_open_h5_rejects_other_kind_and_version(tmp_path: Path) -> None:
+    path = tmp_path / "x.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = "langsurf.other"
+        f.attrs["format_version"] = 1
+    with pytest.raises(LangsurfError, match="expected a langsurf.scene"):
+        with open_h5(path, "langsurf.scene", (1,)):
+            pass
+    with pytest.raises(LangsurfError, match="version 1 is not supported"):
+        with open_h5(path, "langsurf.other", (2,)):
+            pass
+
+
+def test_open_h5_rejects_truncated_file(tmp_path: Path) -> None:
+    path = tmp_path / "x.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = "langsurf.scene"
+        f["big"] = np.zeros(100000)
+    path.write_bytes(path.read_bytes()[:2000])
+    with pytest.raises(LangsurfError, match="not a readable HDF5"):
+        with open_h5(path, "langsurf.scene", (1,)):
+            pass

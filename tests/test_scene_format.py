@@ -1,0 +1,81 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from langsurf.errors import LangsurfError
+from langsurf.formats import scene as scene_format
+from langsurf.formats.scene import Camera, PosedImage, Scene
+
+
+def _rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def make_scene(n: int = 3, points: int = 10, seed: int = 0) -> Scene:
+    rng = np.random.default_rng(seed)
+    cams = [Camera("PINHOLE", 64, 48, 50.0, 51.0, 32.0, 24.0)]
+    images = [PosedImage(f"img_{i}.png", 0, _rotation(rng), rng.normal(size=3)) for i in range(n)]
+    center, scale = scene_format.normalization_from_cameras(images)
+    return Scene(
+        cams,
+        images,
+        rng.normal(size=(points, 3)),
+        rng.integers(0, 255, (points, 3)).astype(np.uint8),
+        rng.random(points).astype(np.float32),
+        center=center,
+        scale=scale,
+    )
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    s = make_scene()
+    path = tmp_path / "scene.h5"
+    scene_format.write(path, s, inputs={"images": "abc"}, options={"matcher": "exhaustive"})
+    r = scene_format.read(path)
+    assert [i.name for i in r.images] == [i.name for i in s.images]
+    for a, b in zip(r.images, s.images):
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(r.points_xyz, s.points_xyz)
+    np.testing.assert_array_equal(r.points_rgb, s.points_rgb)
+    assert r.cameras[0] .fx == 50.0 and r.cameras[0].fy == 51.0
+    assert r.scale == pytest.approx(s.scale)
+    assert r.provenance["options"] == {"matcher": "exhaustive"}
+    assert r.provenance["inputs"] == {"images": "abc"}
+
+
+def test_normalization_puts_cameras_in_unit_sphere() -> None:
+    s = make_scene(n=8)
+    centers = np.stack([i.center for i in s.images])
+    radii = np.linalg.norm((centers - s.center) * s.scale, axis=1)
+    assert radii.max() == pytest.approx(1 / 1.1)
+
+
+def test_invalid_scene_is_not_written(tmp_path: Path) -> None:
+    s = make_scene()
+    s.images[0].R = s.images[0].R * 2.0
+    with pytest.raises(LangsurfError, match="not a rotation"):
+        scene_format.write(tmp_path / "scene.h5", s)
+    assert not any(tmp_path.iterdir())
+
+
+def test_truncated_file_is_rejected(tmp_path: Path) -> None:
+    path = tmp_path / "scene.h5"
+    scene_format.write(path, make_scene(points=5000))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(LangsurfError, match="scene.h5"):
+        scene_format.read(path)
+
+
+def test_missing_dataset_is_rejected(tmp_path: Path) -> None:
+    import h5py
+
+    path = tmp_path / "scene.h5"
+    scene_format.write(path, make_scene())
+    with h5py.File(path, "a") as f:
+        del f["images/R"]
+    with pytest.raises(LangsurfError, match="corrupt"):
+        scene_format.read(path)
