@@ -1,0 +1,1 @@
+"""Gaussian splatting: the rasterizer (`rasterize`), its backends, and the Gaussian model's helpers."""

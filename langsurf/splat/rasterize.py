@@ -1,0 +1,211 @@
+"""One entry point for rendering Gaussians: `rasterize(...)`, with three backends behind it.
+
+Backends (chosen by `backend=`):
+- "torch": `_torch_impl.py`, the readable pure-PyTorch reference; exact, slow, autograd for gradients.
+- "cpu": `_cpu.py` + `csrc/rasterize.cpp`, a C++/OpenMP kernel with a hand-written backward, JIT-built on first use.
+- "gsplat": `_gsplat.py`, gsplat's CUDA rasterizer (only when CUDA is available).
+- "auto": gsplat for CUDA tensors, else cpu, else torch (if no C++ compiler is found).
+
+Semantics shared by "torch" and "cpu" (they match to float32 rounding):
+- Projection as in 3DGS/gsplat: camera-space covariance R Σ Rᵀ, EWA Jacobian with the x/y clamp at 1.3 x the
+  field of view, 0.3 px² low-pass dilation; a Gaussian is culled (radius 0) when its camera z is outside
+  (near, far), its 2D covariance is degenerate, or its 3-sigma square misses the image.
+- Pixel (row i, column j) has its centre at (j + 0.5, i + 0.5) in the pixel coordinates of K.
+- At a pixel, a Gaussian's alpha is min(0.99, opacity * exp(-½ dᵀ Σ₂ᴰ⁻¹ d)); it contributes where alpha >= 1/255.
+  Gaussians are composited front to back in order of camera z (ties by index); compositing stops before the
+  Gaussian that would bring the transmittance T below 1e-4.
+- Per-Gaussian blended quantities: colour (SH + 0.5 clamped at 0, or RGB as given), extra channels, camera z,
+  camera-space normal of the shortest scale axis flipped toward the camera, and plane distance |n · μ_cam|.
+  Nothing is divided by alpha; the background is added to colour only, weighted by the final T.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from langsurf.errors import LangsurfError
+
+BACKENDS = ("auto", "cpu", "torch", "gsplat")
+
+
+@dataclass(frozen=True)
+class RenderCamera:
+    """A pinhole view to render.
+
+    viewmat: [4, 4] world-to-camera, OpenCV axes (x right, y down, z forward): x_cam = R @ x_world + t.
+    K: [3, 3] intrinsics (fx, fy, cx, cy in pixels).
+    """
+
+    viewmat: Tensor  # [4, 4]
+    K: Tensor  # [3, 3]
+    width: int
+    height: int
+    near: float = 0.01
+    far: float = 1e10
+
+
+@dataclass
+class RenderOutput:
+    """What `rasterize` returns; every image is alpha-blended and NOT divided by alpha."""
+
+    color: Tensor  # [H, W, 3] RGB, background added with weight (1 - alpha)
+    channels: Tensor | None  # [H, W, C] extra channels (no background), None if none were given
+    alpha: Tensor  # [H, W] accumulated opacity, 1 - final transmittance
+    depth: Tensor  # [H, W] blended camera z
+    normal: Tensor  # [H, W, 3] blended camera-space normal (shortest axis, flipped toward the camera)
+    plane_distance: Tensor  # [H, W] blended |n · μ_cam|
+    means2d: Tensor  # [N, 2] projected means in pixels; .grad = dL/d(means2d) after backward
+    radii: Tensor  # [N] int32 3-sigma radius in pixels, 0 = culled
+
+
+def rasterize(
+    means: Tensor,  # [N, 3] world
+    quats: Tensor,  # [N, 4] wxyz, normalised inside
+    scales: Tensor,  # [N, 3] activated (>= 0)
+    opacities: Tensor,  # [N] activated, in [0, 1]
+    colors: Tensor,  # [N, 3] RGB, or [N, K, 3] SH coefficients with K >= (sh_degree + 1)^2
+    camera: RenderCamera,
+    channels: Tensor | None = None,  # [N, C]
+    background: Tensor | None = None,  # [3], default black
+    sh_degree: int | None = None,  # None: `colors` are RGB; 0..3: `colors` are SH coefficients
+    backend: str = "auto",
+) -> RenderOutput:
+    """Render Gaussians into one view. All outputs are differentiable w.r.t. every Gaussian input.
+
+    Raises LangsurfError on bad input: wrong shapes or dtypes, NaN/inf parameters, negative scales, opacities
+    outside [0, 1], a zero quaternion, non-positive focal length or image size, an unknown backend.
+    An empty Gaussian set renders the background.
+    """
+    _validate(means, quats, scales, opacities, colors, camera, channels, background, sh_degree)
+    if background is None:
+        background = means.new_zeros(3)
+    name = _choose_backend(backend, means.device)
+    if means.shape[0] == 0:
+        return _empty(means, quats, scales, opacities, colors, camera, channels, background)
+    if name == "torch":
+        from langsurf.splat import _torch_impl
+
+        return _torch_impl.rasterize(means, quats, scales, opacities, colors, camera, channels, background, sh_degree)
+    if name == "cpu":
+        from langsurf.splat import _cpu
+
+        return _cpu.rasterize(means, quats, scales, opacities, colors, camera, channels, background, sh_degree)
+    from langsurf.splat import _gsplat
+
+    return _gsplat.rasterize(means, quats, scales, opacities, colors, camera, channels, background, sh_degree)
+
+
+def _choose_backend(backend: str, device: torch.device) -> str:
+    if backend not in BACKENDS:
+        raise LangsurfError(f"unknown rasterizer backend {backend!r}: use one of {', '.join(BACKENDS)}")
+    if backend == "gsplat":
+        if not (torch.cuda.is_available() and device.type == "cuda"):
+            raise LangsurfError("--backend gsplat needs CUDA tensors on a machine with CUDA: use --backend cpu")
+        from langsurf.splat import _gsplat
+
+        if not _gsplat.available():
+            raise LangsurfError("--backend gsplat needs the gsplat package: pip install gsplat, or use --backend auto")
+        return "gsplat"
+    if backend == "cpu" and device.type != "cpu":
+        raise LangsurfError(f"--backend cpu renders CPU tensors, these are on {device}: use --backend auto")
+    if backend != "auto":
+        return backend
+    if device.type == "cuda":
+        from langsurf.splat import _gsplat
+
+        return "gsplat" if _gsplat.available() else "torch"
+    from langsurf.splat import _cpu
+
+    return "cpu" if device.type == "cpu" and _cpu.available() else "torch"
+
+
+def _validate(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    camera: RenderCamera,
+    channels: Tensor | None,
+    background: Tensor | None,
+    sh_degree: int | None,
+) -> None:
+    n = means.shape[0] if means.dim() == 2 else -1
+    expected = {"means": (means, (n, 3)), "quats": (quats, (n, 4)), "scales": (scales, (n, 3)), "opacities": (opacities, (n,))}
+    if sh_degree is None:
+        expected["colors"] = (colors, (n, 3))
+    else:
+        expected["colors"] = (colors, None)
+        if sh_degree not in (0, 1, 2, 3):
+            raise LangsurfError(f"sh_degree must be 0, 1, 2 or 3 (or None for RGB colours), got {sh_degree}")
+        k = (sh_degree + 1) ** 2
+        if colors.dim() != 3 or colors.shape[0] != n or colors.shape[1] < k or colors.shape[2] != 3:
+            raise LangsurfError(
+                f"colors must be SH coefficients [N, K>={k}, 3] for sh_degree {sh_degree}, got {list(colors.shape)}"
+            )
+    if channels is not None:
+        if channels.dim() != 2:
+            raise LangsurfError(f"channels must be [N, C], got {list(channels.shape)}")
+        expected["channels"] = (channels, (n, channels.shape[1]))
+    if background is not None:
+        expected["background"] = (background, (3,))
+    if n < 0:
+        raise LangsurfError(f"means must be [N, 3], got {list(means.shape)}")
+    for name, (t, shape) in expected.items():
+        if shape is not None and tuple(t.shape) != shape:
+            raise LangsurfError(f"{name} must have shape {list(shape)} (N={n} Gaussians), got {list(t.shape)}")
+        if not t.is_floating_point():
+            raise LangsurfError(f"{name} must be a floating-point tensor, got {t.dtype}")
+        if t.dtype != means.dtype or t.device != means.device:
+            raise LangsurfError(f"{name} is {t.dtype} on {t.device}, but means is {means.dtype} on {means.device}")
+        if not bool(torch.isfinite(t).all()):
+            raise LangsurfError(f"{name} contains NaN or infinite values: check the optimisation (learning rate)")
+    if n > 0:
+        if bool((scales < 0).any()):
+            raise LangsurfError("scales must be activated (>= 0): pass exp(log_scales)")
+        if bool(((opacities < 0) | (opacities > 1)).any()):
+            raise LangsurfError("opacities must be activated (in [0, 1]): pass sigmoid(logits)")
+        if bool((quats.norm(dim=-1) == 0).any()):
+            raise LangsurfError("quats contains a zero quaternion: rotations need a non-zero wxyz quaternion")
+    viewmat, K = camera.viewmat, camera.K
+    if tuple(viewmat.shape) != (4, 4) or tuple(K.shape) != (3, 3):
+        raise LangsurfError(f"camera.viewmat must be [4, 4] and camera.K [3, 3], got {list(viewmat.shape)}, {list(K.shape)}")
+    if not (bool(torch.isfinite(viewmat).all()) and bool(torch.isfinite(K).all())):
+        raise LangsurfError("camera.viewmat or camera.K contains NaN or infinite values")
+    if not (float(K[0, 0]) > 0 and float(K[1, 1]) > 0):
+        raise LangsurfError(f"camera focal lengths must be positive, got fx={float(K[0, 0])}, fy={float(K[1, 1])}")
+    if int(camera.width) <= 0 or int(camera.height) <= 0:
+        raise LangsurfError(f"camera image size must be positive, got {camera.width}x{camera.height}")
+    if not (0 < camera.near < camera.far) or math.isnan(camera.far):
+        raise LangsurfError(f"camera clipping planes need 0 < near < far, got near={camera.near}, far={camera.far}")
+
+
+def _empty(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    camera: RenderCamera,
+    channels: Tensor | None,
+    background: Tensor,
+) -> RenderOutput:
+    """No Gaussians: the background, zero alpha/depth/normal; still connected to the (empty) inputs' graph."""
+    h, w = int(camera.height), int(camera.width)
+    inputs = [means, quats, scales, opacities, colors] + ([channels] if channels is not None else [])
+    zero = sum(t.sum() for t in inputs) * 0.0
+    img = means.new_zeros(h, w)
+    return RenderOutput(
+        color=background.expand(h, w, 3) + zero,
+        channels=None if channels is None else means.new_zeros(h, w, channels.shape[1]) + zero,
+        alpha=img + zero,
+        depth=img + zero,
+        normal=means.new_zeros(h, w, 3) + zero,
+        plane_distance=img + zero,
+        means2d=means.new_zeros(0, 2, requires_grad=means.requires_grad),
+        radii=torch.zeros(0, dtype=torch.int32, device=means.device),
+    )
