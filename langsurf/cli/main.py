@@ -34,10 +34,12 @@ def _root(
 
 # Commands, in pipeline order. Each module defines one function per command.
 from langsurf.cli import info as _info  # noqa: E402
+from langsurf.cli import synth as _synth  # noqa: E402
 from langsurf.cli import train as _train  # noqa: E402
 from langsurf.cli import render as _render  # noqa: E402
 
 app.command("info")(_info.info)
+app.command("synth")(_synth.synth)
 app.command("train")(_train.train)
 app.command("render")(_render.render)
 

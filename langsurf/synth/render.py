@@ -1,0 +1,147 @@
+"""Ray casting of a layout with open3d's RaycastingScene (headless): colour, z-depth, normals, instances.
+
+Shading is view-independent (albedo x (ambient + diffuse sun with hard shadows)), so a Gaussian fit without
+view-dependent colour can reproduce the images exactly. Pixel (i, j) covers [i, i+1] x [j, j+1] in COLMAP's
+convention; colour averages `supersample`^2 rays spread over the pixel, ground truth uses the centre ray.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from langsurf.synth.layout import Layout
+from langsurf.synth.texture import ValueNoise, floor_albedo, object_albedo, wall_albedo
+
+AMBIENT = 0.62  # share of the light that reaches shadowed and back-facing surfaces
+_SHADOW_OFFSET = 1e-3  # metres along the normal before a shadow ray starts (avoids self-hits)
+
+
+@dataclass
+class ViewRender:
+    color: np.ndarray  # [H, W, 3] uint8 sRGB
+    depth: np.ndarray  # [H, W] float32 camera z of the centre ray's hit, 0 where nothing is hit
+    normal: np.ndarray  # [H, W, 3] float32 unit camera-space normal facing the camera, 0 where nothing is hit
+    instance: np.ndarray  # [H, W] int16 instance id, -1 for the room and where nothing is hit
+    surface: np.ndarray  # [H, W] int16 index into Layout.surfaces, -1 where nothing is hit
+
+
+class Renderer:
+    """Casts rays into one layout; holds the acceleration structure and the texture noise."""
+
+    def __init__(self, layout: Layout) -> None:
+        self.layout = layout
+        self._scene = o3d.t.geometry.RaycastingScene()
+        ids = [self._scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(s.mesh)) for s in layout.surfaces]
+        self._surface_of_geometry = np.full(max(ids) + 2, -1, np.int64)
+        self._surface_of_geometry[ids] = np.arange(len(ids))
+        # geometry id INVALID_ID (2**32 - 1) for a miss maps to the last slot, -1
+        self._invalid = o3d.t.geometry.RaycastingScene.INVALID_ID
+        self._noise = ValueNoise(np.random.default_rng([layout.config.seed, 1]))
+        self._offsets = np.random.default_rng([layout.config.seed, 2]).uniform(-50, 50, (len(layout.instances), 3))
+
+    def render(self, R: np.ndarray, t: np.ndarray) -> ViewRender:
+        """One view with world-to-camera pose R [3, 3], t [3] and the layout's intrinsics and size."""
+        cfg = self.layout.config
+        W, H, ss = cfg.width, cfg.height, cfg.supersample
+        centre = -R.T @ t
+        sub = (np.arange(ss) + 0.5) / ss
+        u = (np.arange(W)[:, None] + sub[None, :]).reshape(-1)  # [W * ss]
+        v = (np.arange(H)[:, None] + sub[None, :]).reshape(-1)  # [H * ss]
+        rgb = self.shade_rays(centre, self._directions(R, u, v))
+        color = rgb.reshape(H, ss, W, ss, 3).mean(axis=(1, 3))
+        color = np.round(255.0 * np.clip(color, 0.0, 1.0)).astype(np.uint8)
+
+        dirs = self._directions(R, np.arange(W) + 0.5, np.arange(H) + 0.5)  # [H * W, 3], camera z component 1
+        hit = self._cast(centre, dirs)
+        valid = hit["surface"] >= 0
+        depth = np.where(valid, hit["t"], 0.0)  # z-depth, since each direction has unit camera z
+        normal = np.where(valid[:, None], hit["normal"] @ R.T, 0.0)
+        instance = np.where(valid, self._instance_of(hit["surface"]), -1)
+        return ViewRender(
+            color=color,
+            depth=depth.reshape(H, W).astype(np.float32),
+            normal=normal.reshape(H, W, 3).astype(np.float32),
+            instance=instance.reshape(H, W).astype(np.int16),
+            surface=hit["surface"].reshape(H, W).astype(np.int16),
+        )
+
+    def _directions(self, R: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pixel coordinates u [W'], v [H'] -> world ray directions [H' * W', 3] (row-major), camera z = 1."""
+        Kinv = np.linalg.inv(self.layout.K)
+        uu, vv = np.meshgrid(u, v)
+        pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
+        return (pix @ Kinv.T) @ R  # rows: R^T @ (K^-1 [u, v, 1])
+
+    def _instance_of(self, surface: np.ndarray) -> np.ndarray:
+        table = np.array([s.instance for s in self.layout.surfaces] + [-1])
+        return table[surface]
+
+    def _cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
+        """Rays from one origin -> t [N] (in units of |dir|), surface [N] (-1: miss), points [N, 3] and unit
+        normals [N, 3] oriented against the ray."""
+        rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=1).astype(np.float32)
+        ans = self._scene.cast_rays(o3d.core.Tensor(rays))
+        t = ans["t_hit"].numpy().astype(np.float64)
+        gid = ans["geometry_ids"].numpy().astype(np.int64)
+        surface = np.where(gid == self._invalid, -1, self._surface_of_geometry[np.minimum(gid, len(self._surface_of_geometry) - 1)])
+        t = np.where(surface >= 0, t, 0.0)
+        points = origin + t[:, None] * dirs
+        normal = self.surface_normals(points, surface, ans["primitive_normals"].numpy().astype(np.float64))
+        normal = np.where((np.sum(normal * dirs, axis=1) > 0)[:, None], -normal, normal)
+        return {"t": t, "surface": surface, "points": points, "normal": normal}
+
+    def surface_normals(self, points: np.ndarray, surface: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """The true surface normal: analytic on spheres and cylinder sides, the face normal on flat faces."""
+        normal = face.copy()
+        for s, surf in enumerate(self.layout.surfaces):
+            if surf.kind not in ("sphere", "cylinder"):
+                continue
+            m = surface == s
+            c = np.asarray(self.layout.instances[surf.instance].center)
+            d = points[m] - c
+            if surf.kind == "cylinder":
+                side = np.abs(face[m, 2]) < 0.5
+                d = np.where(side[:, None], d * [1.0, 1.0, 0.0], face[m])
+            normal[m] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return normal
+
+    def shade_rays(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Rays from one origin -> sRGB [N, 3] in [0, 1]; misses are black."""
+        hit = self._cast(origin, dirs)
+        return self.shade_points(hit["points"], hit["normal"], hit["surface"])
+
+    def shade_points(self, points: np.ndarray, normals: np.ndarray, surface: np.ndarray) -> np.ndarray:
+        """Surface points [N, 3] with unit normals [N, 3] (facing the viewer) on surfaces [N] -> sRGB [N, 3]."""
+        albedo = np.zeros((len(points), 3))
+        lay = self.layout
+        for s, surf in enumerate(lay.surfaces):
+            m = surface == s
+            if not m.any():
+                continue
+            p = points[m]
+            if surf.instance >= 0:
+                inst = lay.instances[surf.instance]
+                albedo[m] = object_albedo(self._noise, p, inst.rgb, self._offsets[surf.instance])
+            elif surf.kind == "floor":
+                albedo[m] = floor_albedo(self._noise, p, surf.lab, tile=0.5)
+            else:
+                albedo[m] = wall_albedo(self._noise, p + 31.7 * s, surf.lab, surf.along, surf.bricks)
+        lit = np.clip(normals @ lay.light, 0.0, None)
+        front = (surface >= 0) & (lit > 0)
+        rays = np.concatenate([points[front] + _SHADOW_OFFSET * normals[front], np.broadcast_to(lay.light, (front.sum(), 3))], axis=1)
+        occluded = self._scene.test_occlusions(o3d.core.Tensor(rays.astype(np.float32))).numpy()
+        lit[np.flatnonzero(front)[occluded]] = 0.0
+        shade = AMBIENT + (1.0 - AMBIENT) * lit
+        linear = _srgb_to_linear(albedo) * shade[:, None]
+        return np.where((surface >= 0)[:, None], _linear_to_srgb(linear), 0.0)
+
+
+def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(np.clip(c, 0.0031308, None), 1 / 2.4) - 0.055)
