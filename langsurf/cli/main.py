@@ -35,11 +35,19 @@ def _root(
 # Commands, in pipeline order. Each module defines one function per command.
 from langsurf.cli import info as _info  # noqa: E402
 from langsurf.cli import synth as _synth  # noqa: E402
+from langsurf.cli import models as _models  # noqa: E402
+from langsurf.cli import colmap as _colmap  # noqa: E402
+from langsurf.cli import extract_hcam as _extract_hcam  # noqa: E402
+from langsurf.cli import fit_autoencoder as _fit_autoencoder  # noqa: E402
 from langsurf.cli import train as _train  # noqa: E402
 from langsurf.cli import render as _render  # noqa: E402
 
 app.command("info")(_info.info)
 app.command("synth")(_synth.synth)
+app.add_typer(_models.app, name="models")
+app.command("colmap")(_colmap.colmap)
+app.command("extract-hcam")(_extract_hcam.extract_hcam)
+app.command("fit-autoencoder")(_fit_autoencoder.fit_autoencoder)
 app.command("train")(_train.train)
 app.command("render")(_render.render)
 

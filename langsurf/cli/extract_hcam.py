@@ -1,0 +1,45 @@
+"""`langsurf extract-hcam DATA`: context-aware features pooled over s/m/l masks, per image -> hcam.h5."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from langsurf.cli.common import DataArg, ForceOpt, JsonOpt, QuietOpt, print_summary, progress_display
+from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
+
+
+def extract_hcam(
+    data: DataArg = Path("."),
+    encoder: Annotated[str, typer.Option(help="Dense feature encoder: palette (built in, colour words only), onnx:DIR or transformers:DIR_OR_ID. See `langsurf models`.")] = "palette",
+    masks: Annotated[str, typer.Option(help="Mask generator: classic (built in), onnx:DIR (SAM) or transformers:DIR_OR_ID. See `langsurf models`.")] = "classic",
+    max_image_size: Annotated[int, typer.Option(help="Downscale images so their longest side is at most this many pixels (0: full size). The maps in hcam.h5 have this size.")] = 640,
+    preview: Annotated[bool, typer.Option("--preview", help="Also write DATA/hcam_preview/<image>.png: s/m/l segments (top) and a PCA colouring of their features (bottom).")] = False,
+    force: ForceOpt = False,
+    quiet: QuietOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Hierarchical-Context Awareness Module: per image, dense features of the whole image averaged over every
+    s/m/l mask (paper eq. 3), written to DATA/hcam.h5. Resumable: an interrupted run keeps the images done."""
+    config = ExtractHcamConfig(encoder=encoder, masks=masks, max_image_size=max_image_size, preview=preview, force=force)
+    with progress_display(quiet) as progress:
+        result = run_extract_hcam(data, config, progress)
+    summary = {
+        "hcam": result.path,
+        "status": "up to date" if result.up_to_date else "written",
+        "images": result.images,
+        "computed": result.computed,
+        "reused": result.reused,
+        "encoder": result.encoder,
+        "masks": result.masks,
+        "feature_dim": result.dim,
+        "map_size": f"{result.width}x{result.height}",
+        **{f"segments_{level}": round(n, 1) for level, n in result.segments.items()},
+        "seconds": round(result.seconds, 2),
+        "seconds_per_image": round(result.seconds_per_image, 3),
+    }
+    if result.preview_dir is not None:
+        summary["preview"] = result.preview_dir
+    print_summary("extract-hcam", summary, as_json)

@@ -1,0 +1,43 @@
+"""`langsurf fit-autoencoder DATA`: compress hcam.h5's features to 3-d latents (LangSplat's autoencoder)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from langsurf.cli.common import DataArg, ForceOpt, JsonOpt, QuietOpt, print_summary, progress_display
+from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
+
+
+def fit_autoencoder(
+    data: DataArg = Path("."),
+    epochs: Annotated[int, typer.Option(help="Training epochs (LangSplat/paper: 100), cut so that the total stays under --max-steps.")] = 100,
+    max_steps: Annotated[int, typer.Option(help="Cap on the total number of batches: 20000 is about a minute on a 2-core CPU; raise it (or set it very high) on a GPU to run all epochs.")] = 20000,
+    batch_size: Annotated[int, typer.Option(help="Batch size (paper: 64).")] = 64,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 7e-4).")] = 7e-4,
+    heldout: Annotated[float, typer.Option(help="Share of the segments held out of training to measure the reconstruction.")] = 0.1,
+    seed: Annotated[int, typer.Option(help="Seed of the split, the initialisation and the batch order.")] = 0,
+    force: ForceOpt = False,
+    quiet: QuietOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Fit LangSplat's autoencoder (D -> 3 -> D) on every segment feature of DATA/hcam.h5; writes
+    DATA/autoencoder.h5 and the 3-d latents into hcam.h5, and reports the held-out reconstruction cosine."""
+    config = FitAutoencoderConfig(epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, heldout=heldout, seed=seed, force=force)
+    with progress_display(quiet) as progress:
+        r = run_fit_autoencoder(data, config, progress)
+    summary = {
+        "autoencoder": r.path,
+        "hcam": r.hcam_path,
+        "status": "up to date" if r.up_to_date else "written",
+        "segments": r.segments,
+        "heldout_segments": r.heldout_segments,
+        "epochs": r.epochs,
+        "heldout_cosine": round(r.heldout_cosine, 4),
+        "heldout_cosine_min": round(r.heldout_cosine_min, 4),
+        "train_cosine": round(r.train_cosine, 4),
+        "seconds": round(r.seconds, 2),
+    }
+    print_summary("fit-autoencoder", summary, as_json)

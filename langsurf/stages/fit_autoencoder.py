@@ -1,0 +1,107 @@
+"""Stage `fit-autoencoder`: LangSplat's autoencoder on every segment feature of hcam.h5.
+
+Writes autoencoder.h5 and then the 3-d latent of every segment back into hcam.h5 (both atomically; hcam.h5
+records the digest of the autoencoder.h5 that made its latents, so a crash between the two writes is detected).
+A random share of the segments is held out of training to measure the reconstruction cosine similarity.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from langsurf.errors import LangsurfError
+from langsurf.formats import autoencoder as ae_format
+from langsurf.formats import hcam as hcam_format
+from langsurf.formats import scene as scene_format
+from langsurf.formats.common import file_digest
+from langsurf.models import autoencoder as ae_model
+from langsurf.models.base import LEVELS
+from langsurf.progress import Progress, no_progress
+
+MIN_SEGMENTS = 10
+
+
+@dataclass
+class FitAutoencoderConfig:
+    epochs: int = 100  # LangSplat's value; cut to fit max_steps
+    max_steps: int = 20000  # cap on the total number of batches, so a CPU run takes about a minute
+    batch_size: int = 64
+    lr: float = 7e-4
+    heldout: float = 0.1  # share of the segments held out of training
+    seed: int = 0
+    force: bool = False
+
+
+@dataclass
+class FitAutoencoderResult:
+    path: Path
+    hcam_path: Path
+    up_to_date: bool
+    segments: int
+    train_segments: int
+    heldout_segments: int
+    epochs: int
+    heldout_cosine: float  # mean cosine similarity of held-out features to their reconstruction
+    heldout_cosine_min: float
+    train_cosine: float
+    seconds: float
+
+
+def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Progress = no_progress) -> FitAutoencoderResult:
+    """Fit DATA/autoencoder.h5 on the features of DATA/hcam.h5 and write the latents into hcam.h5."""
+    start = time.perf_counter()
+    scene_path, hcam_path, out = data / "scene.h5", data / hcam_format.FILENAME, data / ae_format.FILENAME
+    if not scene_path.is_file():
+        raise LangsurfError(f"{scene_path}: not found; run `langsurf colmap {data}` (or an importer) first")
+    if not hcam_path.is_file():
+        raise LangsurfError(f"{hcam_path}: not found; run `langsurf extract-hcam {data}` first")
+    if not 0.0 < config.heldout < 1.0:
+        raise LangsurfError(f"--heldout {config.heldout}: must be between 0 and 1")
+    scene = scene_format.read(scene_path)
+    hcam = hcam_format.read(hcam_path)
+    digests = {}
+    for i, img in enumerate(scene.images):
+        path = scene.image_path(data, i)
+        if not path.is_file():
+            raise LangsurfError(f"{path}: image listed in {scene_path} not found")
+        digests[img.name] = file_digest(path)
+    hcam_format.check_images(hcam, digests, hcam_path)
+
+    features = np.concatenate([img.features[level] for img in hcam.images for level in LEVELS])  # [N, D]
+    if len(features) < MIN_SEGMENTS:
+        raise LangsurfError(f"{hcam_path}: only {len(features)} segments; the autoencoder needs at least {MIN_SEGMENTS}")
+    features_digest = hashlib.sha256(np.ascontiguousarray(features, dtype=np.float32).tobytes()).hexdigest()
+    options = {k: v for k, v in asdict(config).items() if k != "force"}
+    if not config.force and out.is_file() and hcam.has_latents and hcam.autoencoder == file_digest(out):
+        old = ae_format.read(out)
+        if old.inputs.get("features") == features_digest and old.options == options:
+            return FitAutoencoderResult(out, hcam_path, True, len(features), 0, 0, 0, old.heldout_cosine, float("nan"), float("nan"), time.perf_counter() - start)
+
+    rng = np.random.default_rng(config.seed)
+    order = rng.permutation(len(features))
+    n_held = max(1, int(round(config.heldout * len(features))))
+    held, train = features[order[:n_held]], features[order[n_held:]]
+    torch.manual_seed(config.seed)
+    model = ae_model.LangAutoencoder(hcam.dim)
+    train_config = ae_model.TrainConfig(config.epochs, config.max_steps, config.batch_size, config.lr, config.seed)
+    epochs = ae_model.train(model, train, train_config, progress)
+    held_cos = ae_model.reconstruction_cosine(model, held)
+    train_cos = ae_model.reconstruction_cosine(model, train)
+
+    ae_format.write(out, ae_format.Autoencoder(model, hcam.encoder, float(held_cos.mean()), {"features": features_digest}, options))
+    for img in hcam.images:
+        img.latents = {level: ae_model.encode(model, img.features[level]) for level in LEVELS}
+    hcam.autoencoder = file_digest(out)
+    hcam_format.write(hcam_path, hcam)
+    return FitAutoencoderResult(
+        path=out, hcam_path=hcam_path, up_to_date=False, segments=len(features), train_segments=len(train),
+        heldout_segments=n_held, epochs=epochs, heldout_cosine=float(held_cos.mean()),
+        heldout_cosine_min=float(held_cos.min()), train_cosine=float(train_cos.mean()),
+        seconds=time.perf_counter() - start,
+    )
