@@ -1,0 +1,141 @@
+"""`langsurf colmap` through the CLI: bad input is one line and exit 2 with nothing written; reruns are cached."""
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from langsurf.cli.main import main
+from langsurf.errors import LangsurfError
+from langsurf.formats import scene as scene_format
+from tests.test_import import make_transforms, write_images, write_strecha
+
+
+def langsurf(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
+    """Run the real entry point in-process (importing the CLI once keeps the tests fast)."""
+    monkeypatch.setattr(sys, "argv", ["langsurf", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    out = capsys.readouterr()
+    return int(exit_info.value.code or 0), out.out, out.err
+
+
+def contents(folder: Path) -> set[str]:
+    return {p.relative_to(folder).as_posix() for p in folder.rglob("*")}
+
+
+def expect_bad_input(monkeypatch, capsys, folder: Path, message: str, *options: str) -> None:
+    before = contents(folder)
+    code, _, err = langsurf(monkeypatch, capsys, "colmap", str(folder), "--quiet", *options)
+    lines = err.strip().splitlines()
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
+    assert contents(folder) == before  # nothing written, no workspace left behind
+
+
+def test_folder_without_images(tmp_path, monkeypatch, capsys) -> None:
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "notes.txt").write_text("not a photo")
+    expect_bad_input(monkeypatch, capsys, tmp_path, "no images")
+
+
+def test_fewer_than_two_images(tmp_path, monkeypatch, capsys) -> None:
+    write_images(tmp_path / "images", ["a.png"], 32, 24)
+    expect_bad_input(monkeypatch, capsys, tmp_path, "at least two")
+
+
+def test_zero_byte_image(tmp_path, monkeypatch, capsys) -> None:
+    write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
+    (tmp_path / "images" / "c.jpg").write_bytes(b"")
+    expect_bad_input(monkeypatch, capsys, tmp_path, "c.jpg: empty (zero-byte) image")
+
+
+def test_unreadable_image(tmp_path, monkeypatch, capsys) -> None:
+    write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
+    (tmp_path / "images" / "c.jpg").write_bytes(b"this is not a jpeg at all" * 10)
+    expect_bad_input(monkeypatch, capsys, tmp_path, "c.jpg: unreadable image")
+
+
+def test_mixed_sizes_with_single_camera(tmp_path, monkeypatch, capsys) -> None:
+    write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
+    write_images(tmp_path / "images", ["c.png"], 40, 30)
+    expect_bad_input(monkeypatch, capsys, tmp_path, "different sizes", "--single-camera")
+
+
+def test_transforms_json_with_missing_keys(tmp_path, monkeypatch, capsys) -> None:
+    make_transforms(tmp_path, np.random.default_rng(0), 3)
+    meta = json.loads((tmp_path / "transforms.json").read_text())
+    del meta["frames"][1]["transform_matrix"]
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    expect_bad_input(monkeypatch, capsys, tmp_path, "frame 1 is missing key 'transform_matrix'")
+    for key in ("fl_x", "frames"):
+        make_transforms(tmp_path, np.random.default_rng(0), 3)
+        meta = json.loads((tmp_path / "transforms.json").read_text())
+        del meta[key]
+        (tmp_path / "transforms.json").write_text(json.dumps(meta))
+        expect_bad_input(monkeypatch, capsys, tmp_path, f"missing key '{key}'")
+
+
+def test_sfm_that_registers_nothing(tmp_path, monkeypatch, capsys) -> None:
+    write_images(tmp_path / "images", ["a.png", "b.png", "c.png"], 96, 72)  # independent noise: no geometry
+    expect_bad_input(monkeypatch, capsys, tmp_path, "registered no images")
+
+
+def test_unknown_option_values(tmp_path, monkeypatch, capsys) -> None:
+    write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
+    expect_bad_input(monkeypatch, capsys, tmp_path, "--matcher 'vocab'", "--matcher", "vocab")
+    expect_bad_input(monkeypatch, capsys, tmp_path, "--from 'nerf'", "--from", "nerf")
+
+
+def test_existing_model_is_not_replaced_by_sfm_without_force(tmp_path, monkeypatch, capsys) -> None:
+    write_strecha(tmp_path, np.random.default_rng(5), 2)
+    (tmp_path / "sparse" / "0").mkdir(parents=True)
+    for name in ("cameras.txt", "images.txt", "points3D.txt"):
+        (tmp_path / "sparse" / "0" / name).write_text("")
+    expect_bad_input(monkeypatch, capsys, tmp_path, "would replace", "--from", "photos")
+
+
+def test_corrupt_or_truncated_scene_h5_is_rejected_on_reading(tmp_path, monkeypatch, capsys) -> None:
+    write_strecha(tmp_path, np.random.default_rng(6), 3)
+    code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
+    assert code == 0, err
+    path = tmp_path / "scene.h5"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(LangsurfError, match="truncated"):
+        scene_format.read(path)
+    code, _, err = langsurf(monkeypatch, capsys, "info", str(path))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    path.write_bytes(b"\0" * len(data))
+    with pytest.raises(LangsurfError, match="not a readable HDF5"):
+        scene_format.read(path)
+    # langsurf colmap itself treats a damaged scene.h5 as its output and writes it again.
+    code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert len(scene_format.read(path).images) == 3
+
+
+def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch, capsys) -> None:
+    """Strecha poses without points: the points come from triangulating SIFT matches with the known poses."""
+    poses = write_strecha(tmp_path, np.random.default_rng(7), 3)
+    code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json")
+    assert code == 0, err
+    first = json.loads(out.strip().splitlines()[-1])
+    assert (first["source"], first["images"], first["registered"], first["status"]) == ("strecha", 3, 3, "written")
+    assert {"images", "registered", "points", "mean_reprojection_error", "seconds"} <= first.keys()
+    assert "extract features" in err  # progress lines on stderr
+    scene = scene_format.read(tmp_path / "scene.h5")
+    np.testing.assert_allclose(scene.images[0].R, poses[0][0], atol=1e-12)
+    assert scene.provenance["options"]["source"] == "strecha"
+
+    code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"].startswith("up to date")
+    code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet", "--force")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    # A changed input (one image) makes the scene stale.
+    cv2.imwrite(str(tmp_path / "images" / "0000.jpg"), np.full((48, 64, 3), 7, np.uint8))
+    code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
