@@ -1,0 +1,91 @@
+"""What the ONNX Runtime backends share: checked loading of a model folder's config.json and .onnx files.
+
+A model folder is what `langsurf models export` writes; every file is checked on load (present, readable,
+the input/output names and ranks the backend feeds), so a wrong file fails with one line naming it, not
+with an ONNX Runtime traceback in the middle of a run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from langsurf.errors import LangsurfError
+
+CONFIG_VERSION = 1
+
+
+def export_hint(kind: str) -> str:
+    """The fix for a broken model folder: write it again with the exporter."""
+    return f"write the folder with `langsurf models export {kind} --from CHECKPOINT --out DIR`"
+
+
+def read_config(model_dir: Path, kind: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """model_dir/config.json of an exported `kind` ("clip" or "sam") folder, with `keys` present."""
+    path = model_dir / "config.json"
+    if not model_dir.is_dir():
+        raise LangsurfError(f"{model_dir}: model folder not found; {export_hint(kind)}")
+    if not path.is_file():
+        raise LangsurfError(f"{path}: missing; {export_hint(kind)}")
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise LangsurfError(f"{path}: not valid JSON ({e}); {export_hint(kind)}") from e
+    if not isinstance(config, dict) or config.get("kind") != kind:
+        found = config.get("kind") if isinstance(config, dict) else None
+        raise LangsurfError(f"{path}: describes a {found!r} model, not {kind!r}; {export_hint(kind)}")
+    if config.get("format_version") != CONFIG_VERSION:
+        raise LangsurfError(
+            f"{path}: format_version {config.get('format_version')!r}, this langsurf reads {CONFIG_VERSION}; "
+            f"{export_hint(kind)}"
+        )
+    missing = [k for k in keys if k not in config]
+    if missing:
+        raise LangsurfError(f"{path}: lacks {', '.join(missing)}; {export_hint(kind)}")
+    return config
+
+
+def open_session(
+    path: Path,
+    inputs: dict[str, int],  # input name -> rank the backend feeds
+    outputs: dict[str, int],  # output name -> rank the backend reads
+    kind: str,
+) -> ort.InferenceSession:
+    """An ONNX Runtime session for `path`, checked to have exactly the named inputs and these outputs."""
+    if not path.is_file():
+        raise LangsurfError(f"{path}: missing; {export_hint(kind)}")
+    available = ort.get_available_providers()
+    providers = [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
+    try:
+        session = ort.InferenceSession(str(path), providers=providers)
+    except Exception as e:  # ONNX Runtime raises its own pybind exception types (InvalidProtobuf, Fail, ...)
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise LangsurfError(f"{path}: not a readable ONNX model ({reason}); {export_hint(kind)}") from e
+    _check_io(path, "input", {i.name: len(i.shape) for i in session.get_inputs()}, inputs, exact=True, kind=kind)
+    _check_io(path, "output", {o.name: len(o.shape) for o in session.get_outputs()}, outputs, exact=False, kind=kind)
+    return session
+
+
+def _check_io(path: Path, what: str, found: dict[str, int], wanted: dict[str, int], exact: bool, kind: str) -> None:
+    def show(d: dict[str, int]) -> str:
+        return ", ".join(f"{name} (rank {rank})" for name, rank in d.items())
+
+    wrong = any(found.get(name) != rank for name, rank in wanted.items()) or (exact and set(found) != set(wanted))
+    if wrong:
+        raise LangsurfError(f"{path}: {what}s are {show(found)}, expected {show(wanted)}; {export_hint(kind)}")
+
+
+def l2_normalize(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    """x / |x| along `axis` (float32; an all-zero vector stays zero)."""
+    x = x.astype(np.float32, copy=False)
+    return x / np.maximum(np.linalg.norm(x, axis=axis, keepdims=True), 1e-12)
+
+
+def check_image(image: np.ndarray) -> None:
+    """The images every backend takes: [H, W, 3] uint8 RGB."""
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an [H, W, 3] uint8 RGB image, got {image.dtype} {image.shape}")

@@ -1,0 +1,183 @@
+"""The ONNX Runtime SAM mask generator: the numpy post-processing by hand, and tiny models end to end."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from langsurf.errors import LangsurfError
+from langsurf.models.base import LEVELS
+from langsurf.models.onnx_sam import (
+    AutoMaskOptions, OnnxSamMaskGenerator, automatic_masks, box_iou, box_nms, mask_boxes, point_grid, sam_pixels,
+    stability_score, upsample_logits,
+)
+from tests import tiny_models as tm
+
+EVERYTHING = AutoMaskOptions(points_per_side=6, points_per_batch=10, pred_iou_thresh=-1.0, stability_score_thresh=0.0)
+
+
+@pytest.fixture(scope="module")
+def sam_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tm.tiny_sam_folder(tmp_path_factory.mktemp("sam"))
+
+
+# --- post-processing against hand-computed cases ---
+
+
+def test_point_grid() -> None:
+    grid = point_grid(2)
+    np.testing.assert_allclose(grid, [[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]])
+    assert point_grid(32).shape == (1024, 2)
+
+
+def test_stability_score() -> None:
+    logits = np.full((2, 4, 4), -5.0)
+    logits[0, :2, :2] = 5.0  # 4 pixels far above 0: stable
+    logits[1, :2, :] = 0.5  # 8 pixels just above 0: none above +1, all above -1
+    logits[1, 0, 0] = 2.0  # ... except one
+    np.testing.assert_allclose(stability_score(logits, 0.0, 1.0), [1.0, 1 / 8])
+
+
+def test_boxes_iou_and_nms() -> None:
+    masks = np.zeros((2, 5, 6), bool)
+    masks[0, 1:3, 2:5] = True
+    masks[1, 4, 0] = True
+    np.testing.assert_array_equal(mask_boxes(masks), [[2, 1, 4, 2], [0, 4, 0, 4]])
+    boxes = np.array([[0, 0, 10, 10], [0, 0, 10, 9], [20, 20, 30, 30], [5, 0, 15, 10]], float)
+    iou = box_iou(boxes, boxes)
+    np.testing.assert_allclose(iou[0], [1.0, 0.9, 0.0, 50 / 150])
+    scores = np.array([0.8, 0.9, 0.7, 0.95])
+    # 3 (best) is kept; 1 overlaps 3 by 45/145 < 0.7: kept; 0 overlaps 1 by 0.9: dropped; 2 is apart: kept
+    np.testing.assert_array_equal(box_nms(boxes, scores, 0.7), [3, 1, 2])
+
+
+def test_sam_pixels_and_upsampling() -> None:
+    image = np.zeros((30, 60, 3), np.uint8)
+    pixels, resized = sam_pixels(image, 64, (0.5, 0.5, 0.5), (0.25, 0.25, 0.25))
+    assert pixels.shape == (1, 3, 64, 64) and resized == (32, 64)
+    np.testing.assert_allclose(pixels[0, :, :32], -2.0)  # (0 - 0.5) / 0.25
+    np.testing.assert_allclose(pixels[0, :, 32:], 0.0)  # the padding
+    low = np.zeros((3, 16, 16), np.float32)
+    low[0] = 7.0
+    low[1, :, :8] = 1.0  # left half of the padded frame = left half of the image (its width fills the frame)
+    low[2, 8:] = 1.0  # bottom half of the frame is padding: cropped away
+    up = upsample_logits(low, 64, resized, (30, 60))
+    assert up.shape == (3, 30, 60)
+    np.testing.assert_allclose(up[0], 7.0)
+    assert (up[1][:, :25] > 0.99).all() and (up[1][:, 35:] < 0.01).all()
+    assert (up[2][:27] < 0.01).all() and up[2].max() < 0.5  # only bilinear bleed at the image's last rows
+
+
+def test_automatic_masks_with_known_decoder() -> None:
+    """A fake SAM whose mask k for a point is a square around it: checks grid, filters, NMS and levels."""
+    height, width = 40, 80
+    half = {0: 6, 1: 12, 2: 200}  # s: small squares, m: medium, l: covers everything
+
+    def embed(pixels: np.ndarray) -> np.ndarray:
+        assert pixels.shape == (1, 3, 64, 64)
+        return np.zeros((1, 4, 16, 16), np.float32)
+
+    def decode(embeddings: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ys, xs = np.mgrid[0:64, 0:64] + 0.5  # the 64 x 64 input frame, upsampled 4x from 16 x 16 below
+        logits = np.empty((len(points), 3, 16, 16), np.float32)
+        for b, (x, y) in enumerate(points):
+            for k in range(3):
+                inside = (np.abs(xs - x) < half[k] * 0.8) & (np.abs(ys - y) < half[k] * 0.8)
+                logits[b, k] = np.where(inside, 50.0, -50.0)[2::4, 2::4]  # sharp edges: stable
+        iou = np.tile([0.9, 0.5, 0.95], (len(points), 1)).astype(np.float32)
+        iou[points[:, 0] > 32, 0] = 0.6  # small masks are not confident on the right half
+        return logits, iou
+
+    result = automatic_masks(np.zeros((height, width, 3), np.uint8), embed, decode, 64, (0, 0, 0), (1, 1, 1),
+                             AutoMaskOptions(points_per_side=4, points_per_batch=5))
+    assert set(result) == set(LEVELS)
+    assert result["m"] == []  # predicted IoU 0.5 < 0.7
+    assert len(result["l"]) == 1  # 16 copies of the whole image, NMS keeps one
+    assert result["l"][0].all()
+    assert len(result["s"]) == 8  # the left half's 8 points; their squares are apart
+    for mask in result["s"]:
+        assert mask.shape == (height, width) and mask.dtype == bool and 0 < mask.sum() < 0.1 * mask.size
+
+
+# --- tiny models exported to ONNX ---
+
+
+def test_generate_levels_of_image_size(sam_dir: Path) -> None:
+    generator = OnnxSamMaskGenerator(sam_dir, EVERYTHING)
+    assert generator.name == f"onnx:{sam_dir}"
+    for height, width in [(48, 64), (70, 35)]:
+        masks = generator.generate(tm.random_image(height, width, seed=height))
+        assert set(masks) == set(LEVELS)
+        for level in LEVELS:
+            assert 1 <= len(masks[level]) <= 36
+            for mask in masks[level]:
+                assert mask.shape == (height, width) and mask.dtype == bool and mask.any()
+
+
+def test_default_options_are_langsplat() -> None:
+    options = AutoMaskOptions()
+    assert (options.points_per_side, options.pred_iou_thresh, options.stability_score_thresh,
+            options.box_nms_thresh) == (32, 0.7, 0.85, 0.7)
+
+
+def _torch_reference(sam_dir: Path) -> tuple[torch.nn.Module, torch.nn.Module]:
+    if tm.HAS_TRANSFORMERS:
+        import transformers
+
+        from langsurf.models.export import SamDecoder, SamEncoder
+
+        model = transformers.SamModel.from_pretrained(sam_dir.parent / "sam_checkpoint").eval()
+        return SamEncoder(model), SamDecoder(model)
+    return tm.write_tiny_sam_folder(sam_dir.parent / "again")
+
+
+def _compare(folder: Path, encoder: torch.nn.Module, decoder: torch.nn.Module) -> None:
+    generator = OnnxSamMaskGenerator(folder)
+    pixels, _ = sam_pixels(tm.random_image(50, 64), generator.input_size, generator._mean, generator._std)
+    embeddings = generator._embed(pixels)
+    for batch in (1, 7):  # the point batch is a dynamic axis
+        points = np.random.default_rng(batch).uniform(0, generator.input_size, (batch, 2)).astype(np.float32)
+        masks, iou = generator._decode(embeddings, points)
+        with torch.no_grad():
+            ref_embeddings = encoder(torch.from_numpy(pixels))
+            ref_masks, ref_iou = decoder(ref_embeddings, torch.from_numpy(points))
+        np.testing.assert_allclose(embeddings, ref_embeddings.numpy(), atol=1e-4, rtol=1e-4)
+        assert masks.shape == (batch, 3, 4 * embeddings.shape[-1], 4 * embeddings.shape[-1])
+        np.testing.assert_allclose(masks, ref_masks.numpy(), atol=1e-4, rtol=1e-4)
+        np.testing.assert_allclose(iou, ref_iou.numpy(), atol=1e-5)
+
+
+def test_onnx_equals_torch(sam_dir: Path) -> None:
+    _compare(sam_dir, *_torch_reference(sam_dir))
+
+
+def test_tiny_sam_without_transformers(tmp_path: Path) -> None:
+    """The plain-torch SAM stand-in exports and runs too (the path taken where transformers is absent)."""
+    encoder, decoder = tm.write_tiny_sam_folder(tmp_path / "sam")
+    _compare(tmp_path / "sam", encoder, decoder)
+    masks = OnnxSamMaskGenerator(tmp_path / "sam", EVERYTHING).generate(tm.random_image(32, 48))
+    assert all(m.shape == (32, 48) for level in LEVELS for m in masks[level])
+
+
+def test_broken_folders(sam_dir: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "sam"
+    shutil.copytree(sam_dir, folder)
+    (folder / "decoder.onnx").write_bytes(b"garbage" * 20)
+    with pytest.raises(LangsurfError, match="decoder.onnx: not a readable ONNX model.*models export sam"):
+        OnnxSamMaskGenerator(folder)
+    shutil.copy(sam_dir / "encoder.onnx", folder / "decoder.onnx")  # an encoder where the decoder belongs
+    with pytest.raises(LangsurfError, match=r"decoder.onnx: inputs are pixel_values \(rank 4\), expected image_embeddings"):
+        OnnxSamMaskGenerator(folder)
+    (folder / "encoder.onnx").unlink()
+    with pytest.raises(LangsurfError, match="encoder.onnx: missing"):
+        OnnxSamMaskGenerator(folder)
+    config = json.loads((sam_dir / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**config, "kind": "clip"}))
+    with pytest.raises(LangsurfError, match="describes a 'clip' model, not 'sam'"):
+        OnnxSamMaskGenerator(folder)
+
