@@ -3,7 +3,7 @@
     .venv/bin/python bench/sfm_accuracy.py [fox fountain-P11 sacre_coeur] [--json] [-- extra colmap options]
 
 Reads ../shared/datasets/<name> in place (a temporary scene folder links to the photos), runs the CLI and
-prints images registered, mean reprojection error, wall time and, where ground truth exists, camera-centre
+prints images registered, mean reprojection error, wall and CPU time and, where ground truth exists, camera-centre
 errors after a similarity (Umeyama) alignment of the recovered centres to the true ones:
 fox: transforms.json centres, errors in % of the diagonal of the bounding box of the registered cameras'
 true centres;
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -45,6 +46,11 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nda
     return s, R, mu_d - s * R @ mu_s
 
 
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def true_centres(name: str) -> dict[str, np.ndarray]:
     """Image file name -> true camera centre."""
     folder = DATASETS / name
@@ -60,12 +66,12 @@ def run(name: str, extra: list[str]) -> dict[str, object]:
     with tempfile.TemporaryDirectory(prefix=f"sfm-{name}-") as tmp:
         data = Path(tmp)
         (data / "images").symlink_to(DATASETS / name / IMAGE_FOLDERS[name])
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), _children_cpu()
         proc = subprocess.run(
             [str(ROOT / ".venv" / "bin" / "langsurf"), "colmap", str(data), "--from", "photos", "--json", "--quiet", *extra],
             capture_output=True, text=True,
         )
-        seconds = time.perf_counter() - start
+        seconds, cpu = time.perf_counter() - start, _children_cpu() - cpu_start
         if proc.returncode != 0:
             return {"dataset": name, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
         summary = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -77,6 +83,7 @@ def run(name: str, extra: list[str]) -> dict[str, object]:
         "points": summary["points"],
         "mean_reprojection_error": summary["mean_reprojection_error"],
         "seconds": round(seconds, 1),
+        "cpu_seconds": round(cpu, 1),  # all threads; on a shared machine wall time also counts others' load
     }
     truth = true_centres(name)
     pairs = [(im.center, truth[Path(im.name).name]) for im in scene.images if Path(im.name).name in truth]

@@ -139,3 +139,22 @@ def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch,
     cv2.imwrite(str(tmp_path / "images" / "0000.jpg"), np.full((48, 64, 3), 7, np.uint8))
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
     assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+
+
+def test_model_with_implausible_focal_length_is_rejected(tmp_path) -> None:
+    """Global SfM can 'register' an image with a 12 px focal length; such a model is refused."""
+    from langsurf.importers.colmap_model import read_reconstruction
+    from langsurf.stages.colmap import check_focal_lengths
+
+    for focal, ok in ((5.0, False), (800.0, True), (20000.0, False)):
+        model = tmp_path / f"f{focal:g}"
+        model.mkdir()
+        (model / "cameras.txt").write_text(f"1 SIMPLE_RADIAL 1000 700 {focal} 500 350 0\n")
+        (model / "images.txt").write_text("1 1 0 0 0 0 0 0 1 a.jpg\n\n2 1 0 0 0 1 0 0 1 b.jpg\n\n")
+        (model / "points3D.txt").write_text("")
+        rec = read_reconstruction(model)
+        if ok:
+            check_focal_lengths(rec, tmp_path)
+        else:
+            with pytest.raises(LangsurfError, match="focal length"):
+                check_focal_lengths(rec, tmp_path)

@@ -85,6 +85,11 @@ def convert(rec: pycolmap.Reconstruction) -> tuple[list[Camera], list[PosedImage
     return cameras, images, xyz, rgb, err
 
 
+def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
+    """Mean over all observations, in px; NaN when the points have no tracks (pycolmap would say 0)."""
+    return rec.compute_mean_reprojection_error() if rec.compute_num_observations() else float("nan")
+
+
 def undistort(model_dir: Path, image_dir: Path, out_dir: Path, image_names: list[str]) -> pycolmap.Reconstruction:
     """Undistort a model and its images to PINHOLE into out_dir/{images,sparse}; return the new model."""
     pycolmap.undistort_images(out_dir, model_dir, image_dir, image_names=image_names, output_type="COLMAP")
@@ -112,6 +117,6 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
     images = [i for i in images if i.name in set(present)]
     return ImportedScene(
         "colmap", cameras, images, image_dir, xyz, rgb, err, skipped=len(registered) - len(present), found=len(registered),
-        mean_reprojection_error=rec.compute_mean_reprojection_error() if len(xyz) else float("nan"),
+        mean_reprojection_error=mean_reprojection_error(rec),
     )
 

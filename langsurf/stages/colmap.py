@@ -317,7 +317,7 @@ def _sfm(data_dir: Path, image_files: list[Path], sizes: dict[Path, tuple[int, i
             "the photos need more texture and overlap (or try --matcher exhaustive)"
         )
     progress(f"register images ({config.mapper})", rec.num_reg_images(), len(names))
-    _check_focal_lengths(rec, image_dir)
+    check_focal_lengths(rec, image_dir)
     sparse = work / "sparse"
     sparse.mkdir()
     rec.write_binary(sparse)
@@ -328,12 +328,12 @@ def _sfm(data_dir: Path, image_files: list[Path], sizes: dict[Path, tuple[int, i
     cameras, images, xyz, rgb, err = colmap_model.convert(undistorted)
     imported = ImportedScene(
         "photos", cameras, images, work / UNDISTORTED_DIR / "images", xyz, rgb, err,
-        found=len(names), mean_reprojection_error=rec.compute_mean_reprojection_error(),
+        found=len(names), mean_reprojection_error=colmap_model.mean_reprojection_error(rec),
     )
     return imported, rec.num_reg_images()
 
 
-def _check_focal_lengths(rec: pycolmap.Reconstruction, image_dir: Path) -> None:
+def check_focal_lengths(rec: pycolmap.Reconstruction, image_dir: Path) -> None:
     """Reject a model with an implausible focal length: global SfM can register every image with wrong poses."""
     lo, hi = FOCAL_RATIO_RANGE
     for iid in rec.reg_image_ids():
@@ -385,7 +385,7 @@ def _triangulate(imported: ImportedScene, config: ColmapConfig, work: Path, prog
     _, _, xyz, rgb, err = colmap_model.convert(rec)
     return dataclasses.replace(
         imported, points_xyz=xyz, points_rgb=rgb, points_error=err,
-        mean_reprojection_error=rec.compute_mean_reprojection_error() if len(xyz) else float("nan"),
+        mean_reprojection_error=colmap_model.mean_reprojection_error(rec),
     )
 
 
