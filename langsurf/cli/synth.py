@@ -8,7 +8,6 @@ from typing import Annotated
 import typer
 
 from langsurf.cli.common import JsonOpt, QuietOpt, Timer, print_summary, progress_display
-from langsurf.synth import SynthConfig, generate
 
 
 def synth(
@@ -18,13 +17,16 @@ def synth(
     width: Annotated[int, typer.Option(help="Image width in pixels.")] = 320,
     height: Annotated[int, typer.Option(help="Image height in pixels.")] = 240,
     objects: Annotated[int, typer.Option(help="Number of objects (2-9); at least one colour is used twice.")] = 6,
+    arc: Annotated[float, typer.Option(help="Degrees of the ring the cameras cover (360: all around).")] = 360.0,
     force: Annotated[bool, typer.Option("--force", help="Replace OUT if it is not empty.")] = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Render a synthetic scene: a textured room with coloured primitives, cameras around them, ground truth."""
+    from langsurf.synth import SynthConfig, generate  # open3d is slow to import: only when this command runs
+
     timer = Timer()
-    config = SynthConfig(seed=seed, views=views, width=width, height=height, objects=objects)
+    config = SynthConfig(seed=seed, views=views, width=width, height=height, objects=objects, arc=arc)
     with progress_display(quiet) as progress:
         result = generate(out, config, progress, force=force)
     summary = {

@@ -48,6 +48,7 @@ class SynthConfig:
     objects: int = 6  # at least one colour is used by two objects
     supersample: int = 2  # rays per pixel side, averaged (anti-aliasing); ground truth uses the pixel centre
     label_every: int = 4  # LERF-style label JSON for views 0, k, 2k, ...
+    arc: float = 360.0  # degrees of the ring the cameras cover (less: a denser arc, e.g. for a quick SfM run)
 
     def validate(self) -> None:
         if self.views < 2:
@@ -58,6 +59,8 @@ class SynthConfig:
             raise LangsurfError(f"objects={self.objects}: must be 2..{len(COLOURS) + 1}")
         if not 1 <= self.supersample <= 4:
             raise LangsurfError(f"supersample={self.supersample}: must be 1..4")
+        if not 0 < self.arc <= 360:
+            raise LangsurfError(f"--arc {self.arc}: must be in (0, 360] degrees")
         if self.label_every < 1:
             raise LangsurfError(f"label_every={self.label_every}: must be at least 1")
 
@@ -124,7 +127,7 @@ def make_layout(config: SynthConfig) -> Layout:
     light = np.array([math.cos(azimuth) * 0.45, math.sin(azimuth) * 0.45, 0.9])
     fx = config.width / 2 / math.tan(math.radians(HFOV_DEGREES) / 2)
     K = np.array([[fx, 0.0, config.width / 2], [0.0, fx, config.height / 2], [0.0, 0.0, 1.0]])
-    return Layout(config, categories, instances, surfaces, light / np.linalg.norm(light), K, _draw_poses(rng, config.views))
+    return Layout(config, categories, instances, surfaces, light / np.linalg.norm(light), K, _draw_poses(rng, config.views, config.arc))
 
 
 def _draw_instances(rng: np.random.Generator, n: int) -> list[Instance]:
@@ -203,11 +206,12 @@ def _room(rng: np.random.Generator) -> list[Surface]:
     return [floor, *walls]
 
 
-def _draw_poses(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _draw_poses(rng: np.random.Generator, n: int, arc: float) -> list[tuple[np.ndarray, np.ndarray]]:
     phase = rng.uniform(0, 2 * math.pi)
+    step = math.radians(arc) / (n if arc >= 360 else n - 1)  # a full ring does not repeat its first view
     poses = []
     for k in range(n):
-        a = phase + 2 * math.pi * k / n + rng.uniform(-0.2, 0.2) * math.pi / n
+        a = phase + step * (k + rng.uniform(-0.1, 0.1))
         r = CAMERA_RADIUS + rng.uniform(-0.15, 0.15)
         centre = np.array([r * math.cos(a), r * math.sin(a), CAMERA_HEIGHTS[k % 2] + rng.uniform(-0.08, 0.08)])
         poses.append(look_at(centre, LOOK_AT + rng.uniform(-0.1, 0.1, 3)))

@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 
 from langsurf.synth.layout import Layout
-from langsurf.synth.texture import ValueNoise, floor_albedo, object_albedo, wall_albedo
+from langsurf.synth.texture import ValueNoise, floor_albedo, object_albedo, srgb_to_lab, wall_albedo
 
 AMBIENT = 0.62  # share of the light that reaches shadowed and back-facing surfaces
 _SHADOW_OFFSET = 1e-3  # metres along the normal before a shadow ray starts (avoids self-hits)
@@ -40,7 +40,9 @@ class Renderer:
         # geometry id INVALID_ID (2**32 - 1) for a miss maps to the last slot, -1
         self._invalid = o3d.t.geometry.RaycastingScene.INVALID_ID
         self._noise = ValueNoise(np.random.default_rng([layout.config.seed, 1]))
-        self._offsets = np.random.default_rng([layout.config.seed, 2]).uniform(-50, 50, (len(layout.instances), 3))
+        # per surface: a shift of the texture coordinates, so no two surfaces look alike
+        self._offsets = np.random.default_rng([layout.config.seed, 2]).uniform(-50, 50, (len(layout.surfaces), 3))
+        self._object_lab = [srgb_to_lab(i.rgb) for i in layout.instances]
 
     def render(self, R: np.ndarray, t: np.ndarray) -> ViewRender:
         """One view with world-to-camera pose R [3, 3], t [3] and the layout's intrinsics and size."""
@@ -70,10 +72,11 @@ class Renderer:
 
     def _directions(self, R: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Pixel coordinates u [W'], v [H'] -> world ray directions [H' * W', 3] (row-major), camera z = 1."""
-        Kinv = np.linalg.inv(self.layout.K)
-        uu, vv = np.meshgrid(u, v)
-        pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
-        return (pix @ Kinv.T) @ R  # rows: R^T @ (K^-1 [u, v, 1])
+        K = self.layout.K
+        cam = np.ones((len(v), len(u), 3))
+        cam[:, :, 0] = (u - K[0, 2]) / K[0, 0]
+        cam[:, :, 1] = ((v - K[1, 2]) / K[1, 1])[:, None]
+        return cam.reshape(-1, 3) @ R  # rows: R^T @ (K^-1 [u, v, 1])
 
     def _instance_of(self, surface: np.ndarray) -> np.ndarray:
         table = np.array([s.instance for s in self.layout.surfaces] + [-1])
@@ -115,32 +118,28 @@ class Renderer:
 
     def shade_points(self, points: np.ndarray, normals: np.ndarray, surface: np.ndarray) -> np.ndarray:
         """Surface points [N, 3] with unit normals [N, 3] (facing the viewer) on surfaces [N] -> sRGB [N, 3]."""
-        albedo = np.zeros((len(points), 3))
+        albedo = np.zeros((len(points), 3), np.float32)  # linear RGB
         lay = self.layout
+        points32 = points.astype(np.float32)  # texture coordinates: float32 is precise enough and faster
         for s, surf in enumerate(lay.surfaces):
             m = surface == s
             if not m.any():
                 continue
-            p = points[m]
+            p, shift = points32[m], self._offsets[s].astype(np.float32)
             if surf.instance >= 0:
-                inst = lay.instances[surf.instance]
-                albedo[m] = object_albedo(self._noise, p, inst.rgb, self._offsets[surf.instance])
+                albedo[m] = object_albedo(self._noise, p + shift, self._object_lab[surf.instance])
             elif surf.kind == "floor":
-                albedo[m] = floor_albedo(self._noise, p, surf.lab, tile=0.5)
+                albedo[m] = floor_albedo(self._noise, p[:, :2], surf.lab, tile=0.5)
             else:
-                albedo[m] = wall_albedo(self._noise, p + 31.7 * s, surf.lab, surf.along, surf.bricks)
+                albedo[m] = wall_albedo(self._noise, np.stack([p @ surf.along, p[:, 2]], axis=1) + shift[:2], surf.lab, surf.bricks)
         lit = np.clip(normals @ lay.light, 0.0, None)
         front = (surface >= 0) & (lit > 0)
         rays = np.concatenate([points[front] + _SHADOW_OFFSET * normals[front], np.broadcast_to(lay.light, (front.sum(), 3))], axis=1)
         occluded = self._scene.test_occlusions(o3d.core.Tensor(rays.astype(np.float32))).numpy()
         lit[np.flatnonzero(front)[occluded]] = 0.0
         shade = AMBIENT + (1.0 - AMBIENT) * lit
-        linear = _srgb_to_linear(albedo) * shade[:, None]
+        linear = albedo * shade[:, None].astype(np.float32)
         return np.where((surface >= 0)[:, None], _linear_to_srgb(linear), 0.0)
-
-
-def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def _linear_to_srgb(c: np.ndarray) -> np.ndarray:

@@ -1,50 +1,70 @@
-"""Procedural solid textures: value noise in 3D and the albedo of each kind of surface.
+"""Procedural textures: value noise and the albedo of each kind of surface.
 
 Textures are functions of the world position of a surface point (no UV maps), so every view sees the same
-albedo at the same point, which is what SfM and a 3DGS fit need. Object albedo keeps the hue and chroma of the
-object's named colour and varies only its CIELAB lightness, so the colour name stays unambiguous.
+albedo at the same point, which is what SfM and a 3DGS fit need. Room surfaces are flat and use 2D noise in
+their own plane; objects use solid (3D) noise. Object albedo keeps the a*, b* of the object's named colour and
+varies only its CIELAB lightness, so the colour name stays unambiguous. Albedos are returned in linear RGB.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from skimage.color import lab2rgb, rgb2lab
+
+_T2, _T3 = 256, 64  # periods (lattice cells) of the 2D and 3D value tables
+_XYZ_TO_LINEAR_RGB = np.array([[3.2404542, -1.5371385, -0.4985314], [-0.9692660, 1.8760108, 0.0415560], [0.0556434, -0.2040259, 1.0572252]], np.float32)
+_WHITE_D65 = np.array([0.95047, 1.0, 1.08883], np.float32)
 
 
 class ValueNoise:
-    """Lattice value noise in 3D, smooth (smoothstep-interpolated), values in [0, 1]; seeded and deterministic."""
+    """Lattice value noise from seeded random tables, smoothstep-interpolated, values in [0, 1]."""
 
     def __init__(self, rng: np.random.Generator) -> None:
-        perm = rng.permutation(256)
-        self._perm = np.concatenate([perm, perm]).astype(np.int32)  # [512]
-        self._values = rng.random(256).astype(np.float32)  # [256]
+        self._table2 = rng.random(_T2 * _T2).astype(np.float32)  # [T2 * T2]
+        self._table3 = rng.random(_T3**3).astype(np.float32)  # [T3 ** 3]
 
-    def __call__(self, p: np.ndarray, frequency: float) -> np.ndarray:
-        """p [N, 3] world points -> [N] float32 noise at `frequency` lattice cells per world unit."""
-        q = p * frequency
-        cell = np.floor(q)
-        f = (q - cell).astype(np.float32)
+    def cell(self, ij: np.ndarray) -> np.ndarray:
+        """Integer 2D cells ij [N, 2] -> [N] one random value in [0, 1) per cell (a tile, a brick)."""
+        i = ij.astype(np.int64) % _T2
+        return self._table2[i[:, 0] * _T2 + i[:, 1]]
+
+    def noise2(self, uv: np.ndarray, frequency: float) -> np.ndarray:
+        """uv [N, 2] -> [N] float32 noise at `frequency` lattice cells per world unit."""
+        q = uv * frequency
+        c = np.floor(q)
+        f = (q - c).astype(np.float32)
         f = f * f * (3.0 - 2.0 * f)
-        g = 1.0 - f
-        i0 = cell.astype(np.int64).astype(np.int32) & 255  # [N, 3]
-        i1 = (i0 + 1) & 255
-        perm, values = self._perm, self._values
-        hx = (perm[i0[:, 0]], perm[i1[:, 0]])
+        i0 = c.astype(np.int64) % _T2
+        i1 = (i0 + 1) % _T2
+        t = self._table2
+        r0, r1 = i0[:, 0] * _T2, i1[:, 0] * _T2
+        a = t[r0 + i0[:, 1]] + f[:, 1] * (t[r0 + i1[:, 1]] - t[r0 + i0[:, 1]])
+        b = t[r1 + i0[:, 1]] + f[:, 1] * (t[r1 + i1[:, 1]] - t[r1 + i0[:, 1]])
+        return a + f[:, 0] * (b - a)
+
+    def noise3(self, p: np.ndarray, frequency: float) -> np.ndarray:
+        """p [N, 3] -> [N] float32 noise at `frequency` lattice cells per world unit."""
+        q = p * frequency
+        c = np.floor(q)
+        f = (q - c).astype(np.float32)
+        f = f * f * (3.0 - 2.0 * f)
+        i0 = c.astype(np.int64) % _T3
+        i1 = (i0 + 1) % _T3
+        t = self._table3
         out = np.zeros(len(p), np.float32)
-        for dx in (0, 1):
-            wx = f[:, 0] if dx else g[:, 0]
-            for dy in (0, 1):
-                wxy = wx * (f[:, 1] if dy else g[:, 1])
-                hy = perm[hx[dx] + (i1[:, 1] if dy else i0[:, 1])]
-                out += wxy * (g[:, 2] * values[perm[hy + i0[:, 2]]] + f[:, 2] * values[perm[hy + i1[:, 2]]])
+        for ix, wx in ((i0[:, 0], 1.0 - f[:, 0]), (i1[:, 0], f[:, 0])):
+            for iy, wy in ((i0[:, 1], 1.0 - f[:, 1]), (i1[:, 1], f[:, 1])):
+                row = (ix * _T3 + iy) * _T3
+                out += wx * wy * (t[row + i0[:, 2]] + f[:, 2] * (t[row + i1[:, 2]] - t[row + i0[:, 2]]))
         return out
 
-    def fbm(self, p: np.ndarray, frequency: float, octaves: int, gain: float = 0.6) -> np.ndarray:
-        """Sum of `octaves` octaves from `frequency` up (each doubling), [N] in about [-1, 1]."""
-        total, amplitude, norm = np.zeros(len(p), np.float32), 1.0, 0.0
+    def fbm(self, x: np.ndarray, frequency: float, octaves: int, gain: float = 0.6) -> np.ndarray:
+        """Octaves from `frequency` up (each doubling) of noise2 (x [N, 2]) or noise3 (x [N, 3]), [N] in about
+        [-1, 1]."""
+        noise = self.noise2 if x.shape[1] == 2 else self.noise3
+        total, amplitude, norm = np.zeros(len(x), np.float32), 1.0, 0.0
         for k in range(octaves):
-            # A fixed irrational offset per octave keeps lattice points of different octaves from lining up.
-            total += amplitude * (2.0 * self(p + 17.31 * (k + 1), frequency * 2**k) - 1.0)
+            # An irrational offset per octave keeps the lattices of different octaves from lining up.
+            total += amplitude * (2.0 * noise(x + 17.31 * (k + 1), frequency * 2**k) - 1.0)
             norm += amplitude
             amplitude *= gain
         return total / norm
@@ -55,61 +75,63 @@ def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _lab_to_srgb(L: np.ndarray, lab: np.ndarray) -> np.ndarray:
-    """[N] lightness with a fixed [3] colour's a*, b* -> [N, 3] sRGB in [0, 1] (out-of-gamut values clipped)."""
-    pts = np.empty((len(L), 3))
-    pts[:, 0] = np.clip(L, 0.0, 100.0)
-    pts[:, 1:] = lab[1:]
-    return np.clip(lab2rgb(pts[None])[0], 0.0, 1.0)
+def spots(noise: ValueNoise, x: np.ndarray, frequency: float, coverage: float) -> np.ndarray:
+    """[N] in [0, 1]: blobs of about 1/frequency covering roughly `coverage` of the surface (SIFT's blobs)."""
+    n = noise.noise2(x, frequency) if x.shape[1] == 2 else noise.noise3(x, frequency)
+    edge = 1.0 - 0.55 * coverage - 0.25
+    return _smoothstep(edge, edge + 0.05, n)
 
 
-def srgb_lab(rgb: tuple[int, int, int]) -> np.ndarray:
+def lab_to_linear(L: np.ndarray, lab: np.ndarray) -> np.ndarray:
+    """Lightness [N] with the a*, b* of a fixed CIELAB colour lab [3] -> linear RGB [N, 3] clipped to [0, 1]."""
+    fy = (np.clip(L, 0.0, 100.0).astype(np.float32) + 16.0) / 116.0
+    f = np.stack([fy + np.float32(lab[1] / 500.0), fy, fy - np.float32(lab[2] / 200.0)], axis=1)
+    xyz = np.where(f > 6 / 29, f * f * f, np.float32(3 * (6 / 29) ** 2) * (f - np.float32(4 / 29))) * _WHITE_D65
+    return np.clip(xyz @ _XYZ_TO_LINEAR_RGB.T, 0.0, 1.0)
+
+
+def srgb_to_lab(rgb: tuple[int, int, int]) -> np.ndarray:
     """8-bit sRGB -> [3] CIELAB (D65)."""
-    return rgb2lab(np.asarray(rgb, np.float64)[None, None] / 255.0)[0, 0]
+    c = np.asarray(rgb, np.float64) / 255.0
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    xyz = np.linalg.solve(_XYZ_TO_LINEAR_RGB.astype(np.float64), linear) / _WHITE_D65
+    f = np.where(xyz > (6 / 29) ** 3, np.cbrt(xyz), xyz / (3 * (6 / 29) ** 2) + 4 / 29)
+    return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
 
 
-def object_albedo(noise: ValueNoise, p: np.ndarray, rgb: tuple[int, int, int], offset: np.ndarray) -> np.ndarray:
-    """Albedo [N, 3] sRGB of an object of named colour `rgb` at points p [N, 3].
-
-    Multi-scale blotches plus darker speckles, lightness only (about -13..+7 L*), so that SIFT finds features
-    at every scale while the hue stays the object's.
-    """
-    lab = srgb_lab(rgb)
-    q = p + offset
-    blotch = noise.fbm(q, 3.0, 5)  # 3..48 cycles per metre
-    speckle = _smoothstep(0.62, 0.72, noise(q, 14.0))
-    L = lab[0] + 9.0 * blotch - 6.0 * speckle
-    return _lab_to_srgb(L, lab)
+def object_albedo(noise: ValueNoise, p: np.ndarray, lab: np.ndarray) -> np.ndarray:
+    """Linear albedo [N, 3] of an object of CIELAB base colour lab [3] at (offset) points p [N, 3]:
+    multi-scale blotches and darker speckles, lightness only (about -22..+10 L*)."""
+    L = lab[0] + 10.0 * noise.fbm(p, 3.0, 4) - 10.0 * spots(noise, p, 11.0, 0.3) - 7.0 * spots(noise, p + 5.3, 23.0, 0.3)
+    return lab_to_linear(L, lab)
 
 
-def floor_albedo(noise: ValueNoise, p: np.ndarray, lab: np.ndarray, tile: float) -> np.ndarray:
-    """Tiled floor: square tiles of side `tile` with a lightness per tile, dark grout lines and stone-like noise."""
-    ij = np.floor(p[:, :2] / tile)
-    per_tile = noise(np.column_stack([ij, np.zeros(len(p))]), 1.0) - 0.5  # lattice value: one per tile
-    local = p[:, :2] / tile - ij
+def floor_albedo(noise: ValueNoise, xy: np.ndarray, lab: np.ndarray, tile: float) -> np.ndarray:
+    """Terrazzo tiles: square tiles of side `tile` with a lightness each, dark grout lines, dark and light chips
+    and a stone-like mottling. xy [N, 2] floor coordinates."""
+    ij = np.floor(xy / tile)
+    local = xy / tile - ij
     edge = np.minimum(local, 1.0 - local).min(axis=1) * tile
     grout = 1.0 - _smoothstep(0.006, 0.014, edge)
-    L = lab[0] + 22.0 * per_tile + 10.0 * noise.fbm(p, 2.0, 5) - 25.0 * grout
-    return _lab_to_srgb(L, lab)
+    L = (lab[0] + 24.0 * (noise.cell(ij) - 0.5) + 8.0 * noise.fbm(xy, 2.0, 4) - 25.0 * grout
+         - 18.0 * spots(noise, xy, 35.0, 0.25) + 14.0 * spots(noise, xy + 3.7, 22.0, 0.2))
+    return lab_to_linear(L, lab)
 
 
-def wall_albedo(noise: ValueNoise, p: np.ndarray, lab: np.ndarray, along: np.ndarray, bricks: bool) -> np.ndarray:
-    """A wall: brick courses (a lightness per brick, mortar lines) or plaster with large stains, plus fine noise.
-
-    `along` [3] is the wall's horizontal direction, so bricks run along it.
-    """
-    u, v = p @ along, p[:, 2]
-    fine = noise.fbm(p, 3.0, 4)
+def wall_albedo(noise: ValueNoise, uz: np.ndarray, lab: np.ndarray, bricks: bool) -> np.ndarray:
+    """A wall, uz [N, 2] (horizontal position along the wall, height): brick courses (a lightness per brick,
+    mortar lines) or plaster with large stains, both with spots and fine noise."""
+    u, z = uz[:, 0], uz[:, 1]
+    detail = 7.0 * noise.fbm(uz, 3.0, 4) - 16.0 * spots(noise, uz, 12.0, 0.25)
     if bricks:
         bw, bh = 0.36, 0.16
-        row = np.floor(v / bh)
-        col = np.floor(u / bw + 0.5 * (row % 2))
-        per_brick = noise(np.column_stack([col, row, np.full(len(p), 7.0)]), 1.0) - 0.5  # one per brick
-        lu, lv = u / bw + 0.5 * (row % 2) - col, v / bh - row
-        edge = np.minimum(np.minimum(lu, 1.0 - lu) * bw, np.minimum(lv, 1.0 - lv) * bh)
+        row = np.floor(z / bh)
+        shifted = u / bw + 0.5 * (row % 2)
+        col = np.floor(shifted)
+        lu, lz = shifted - col, z / bh - row
+        edge = np.minimum(np.minimum(lu, 1.0 - lu) * bw, np.minimum(lz, 1.0 - lz) * bh)
         mortar = 1.0 - _smoothstep(0.008, 0.016, edge)
-        L = lab[0] + 26.0 * per_brick + 8.0 * fine - 22.0 * mortar
+        L = lab[0] + 28.0 * (noise.cell(np.stack([col, row], axis=1)) - 0.5) - 22.0 * mortar + detail
     else:
-        stains = noise.fbm(p, 0.8, 3)
-        L = lab[0] + 18.0 * stains + 10.0 * fine
-    return _lab_to_srgb(L, lab)
+        L = lab[0] + 18.0 * noise.fbm(uz, 0.8, 3) + 12.0 * spots(noise, uz + 9.1, 6.0, 0.3) + detail
+    return lab_to_linear(L, lab)
