@@ -22,7 +22,7 @@ class ClassicMaskGenerator:
 
     def __init__(
         self,
-        scale: float = 100.0,
+        scale: float = 250.0,
         sigma: float = 0.8,
         merge_m: float = 8.0,
         merge_l: float = 20.0,

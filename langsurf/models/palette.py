@@ -8,12 +8,12 @@ brown); a softmax of the negative distance over prototypes, summed per name, giv
 K names. Text side. Colour words (and synonyms, with "dark"/"light" modifiers) are turned into CIELAB points and
 assigned in exactly the same way, so image and text share one space.
 
-The feature is sqrt(p) (the Hellinger embedding): it is L2-normalised by construction, cos(sqrt p, sqrt q) is
-the Bhattacharyya coefficient, and the colourless query (uniform distribution, the relevancy's canonical
-negatives) sits at cos = 1/sqrt(K) from any sharp colour. With K = 15 a red pixel scores cos 1 against "red" and
-0.26 against "object", so the LERF relevancy sigmoid(10 (cos q - cos neg)) is ~1 on red pixels and ~0.07 on
-others. Subtracting the mean instead would send the uniform distribution to the zero vector, which has no
-direction to compare with.
+The feature is p / |p|: non-negative, so the colourless query (uniform distribution, the relevancy's canonical
+negatives) sits at cos = 1/sqrt(K) (0.26 for K = 15) from any sharp colour, while a sharp colour scores cos ~1
+against its own name and only the small soft-assignment leak against a neighbour (blue vs purple ~0.05). The
+LERF relevancy sigmoid(10 (cos q - cos neg)) is then ~1 on the named colour and ~0.1 elsewhere. (sqrt(p), the
+Hellinger embedding, was tried first: it magnifies a 2% leak to cos 0.14 and put "purple" at 0.5 relevancy on
+blue objects. Subtracting the mean instead would send the uniform distribution to the zero vector.)
 """
 
 from __future__ import annotations
@@ -96,37 +96,37 @@ class PaletteEncoder:
                 protos.append(_linear_to_srgb(linear * shade))
                 owner.append(k)
         self._proto_lab = rgb2lab(np.asarray(protos)[None])[0]  # [P, 3]
-        self._owner = np.asarray(owner)  # [P] name index of each prototype
+        self._name_starts = np.searchsorted(owner, np.arange(self.dim))  # [K] first prototype of each name
         self._base_lab = {name: rgb2lab(np.asarray(rgb, np.float64)[None, None] / 255.0)[0, 0] for name, rgb in VOCABULARY.items()}
 
     def options(self) -> dict[str, float]:
         return {"temperature": self.temperature, "lightness_weight": self.lightness_weight, "blur_sigma": self.blur_sigma}
 
     def assign(self, lab: np.ndarray) -> np.ndarray:
-        """lab [..., 3] CIELAB -> [..., K] distribution over the vocabulary's names."""
-        diff = lab[..., None, :] - self._proto_lab  # [..., P, 3]
-        diff[..., 0] *= self.lightness_weight
-        dist = np.sqrt(np.einsum("...pc,...pc->...p", diff, diff))
-        logits = -(dist - dist.min(axis=-1, keepdims=True)) / self.temperature
-        w = np.exp(logits)
-        w /= w.sum(axis=-1, keepdims=True)
-        p = np.zeros(w.shape[:-1] + (self.dim,), dtype=np.float64)
-        for k in range(self.dim):
-            p[..., k] = w[..., self._owner == k].sum(axis=-1)
-        return p
+        """lab [..., 3] CIELAB -> [..., K] float32 distribution over the vocabulary's names."""
+        x = np.asarray(lab, dtype=np.float32).reshape(-1, 3)
+        sq = np.zeros((len(x), len(self._proto_lab)), dtype=np.float32)  # [N, P] weighted squared distances
+        for ch, weight in enumerate((self.lightness_weight, 1.0, 1.0)):
+            sq += (weight * (x[:, ch : ch + 1] - self._proto_lab[:, ch].astype(np.float32))) ** 2
+        dist = np.sqrt(sq)
+        w = np.exp((dist.min(axis=1, keepdims=True) - dist) / np.float32(self.temperature))
+        p = np.add.reduceat(w, self._name_starts, axis=1)  # prototypes are stored grouped by name
+        p /= p.sum(axis=1, keepdims=True)
+        return p.reshape(np.shape(lab)[:-1] + (self.dim,))
 
     def encode_image(self, image: np.ndarray) -> np.ndarray:
-        """image [H, W, 3] uint8 RGB -> features [K, H, W] float32, sqrt of the per-pixel name distribution."""
+        """image [H, W, 3] uint8 RGB -> features [K, H, W] float32, the per-pixel name distribution, L2-normalised."""
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected an [H, W, 3] RGB image, got shape {image.shape}")
         rgb = image.astype(np.float32) / 255.0
         if self.blur_sigma > 0:
             rgb = gaussian_filter(rgb, sigma=(self.blur_sigma, self.blur_sigma, 0))
         p = self.assign(rgb2lab(rgb).astype(np.float32))
-        return np.sqrt(p).astype(np.float32).transpose(2, 0, 1).copy()
+        f = p / np.linalg.norm(p, axis=-1, keepdims=True)
+        return f.astype(np.float32).transpose(2, 0, 1).copy()
 
     def encode_text(self, text: str) -> np.ndarray:
-        """Colour words of `text` -> [K] float32 sqrt-distribution; "object"/"things"/... -> uniform."""
+        """Colour words of `text` -> [K] float32 L2-normalised distribution; "object"/"things"/... -> uniform."""
         words = re.findall(r"[a-z]+", text.lower())
         dists: list[np.ndarray] = []
         modifier: str | None = None
@@ -148,7 +148,7 @@ class PaletteEncoder:
                 f"use a colour ({', '.join(self.names)}, or a synonym such as crimson, navy, gray) "
                 "or a real model (--encoder onnx:DIR, see `langsurf models`)"
             )
-        q = np.sqrt(np.mean(dists, axis=0))
+        q = np.mean(dists, axis=0)
         return (q / np.linalg.norm(q)).astype(np.float32)
 
     def _colour_of(self, word: str) -> tuple[str, str | None] | None:

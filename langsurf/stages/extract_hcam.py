@@ -20,6 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import scipy.sparse
 import torch
 
 from langsurf.errors import LangsurfError
@@ -182,7 +183,6 @@ def upsample(features: np.ndarray, height: int, width: int) -> np.ndarray:
 def pool_masks(
     features: np.ndarray,  # [D, H, W] dense features at mask resolution
     masks: list[np.ndarray],  # M bool [H, W]
-    chunk: int = 64,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 3: each mask's average feature, L2-normalised, and the level's disjoint segment map.
 
@@ -191,22 +191,25 @@ def pool_masks(
     Each feature is pooled over its whole mask, including the pixels a smaller mask covers in `seg`.
     """
     d, h, w = features.shape
-    areas = np.array([int(m.sum()) for m in masks], dtype=np.int64)
-    order = [i for i in np.argsort(-areas, kind="stable") if areas[i] > 0]
-    painted = np.full((h, w), -1, dtype=np.int64)
+    pixels = [np.flatnonzero(m) for m in masks]  # each mask's pixel indices into the flattened image
+    areas = np.array([len(p) for p in pixels], dtype=np.int64)
+    order = [int(i) for i in np.argsort(-areas, kind="stable") if areas[i] > 0]
+    painted = np.full(h * w, -1, dtype=np.int64)
     for rank, i in enumerate(order):
-        painted[masks[i]] = rank
+        painted[pixels[i]] = rank
     visible = np.unique(painted[painted >= 0])  # ranks still visible
-    remap = np.full(len(order), -1, dtype=np.int32)
+    remap = np.full(len(order) + 1, -1, dtype=np.int32)  # the last entry maps painted -1 to -1
     remap[visible] = np.arange(len(visible), dtype=np.int32)
-    seg = np.where(painted >= 0, remap[np.maximum(painted, 0)], -1).astype(np.int32) if order else painted.astype(np.int32)
-    flat = features.reshape(d, h * w)
+    seg = remap[painted].reshape(h, w)
     kept = [order[r] for r in visible]
-    pooled = np.zeros((len(kept), d), dtype=np.float32)
-    for start in range(0, len(kept), chunk):
-        idx = kept[start : start + chunk]
-        weights = np.stack([masks[i].reshape(-1) for i in idx]).astype(np.float32)  # [m, H*W]
-        pooled[start : start + len(idx)] = (weights @ flat.T) / areas[idx, None]
+    if not kept:
+        return seg, np.zeros((0, d), dtype=np.float32)
+    # the sum over each mask as one sparse [M', H*W] x [H*W, D] product
+    indptr = np.concatenate([[0], np.cumsum(areas[kept])])
+    indices = np.concatenate([pixels[i] for i in kept])
+    weights = np.repeat(1.0 / areas[kept], areas[kept]).astype(np.float32)
+    averaging = scipy.sparse.csr_matrix((weights, indices, indptr), shape=(len(kept), h * w))
+    pooled = np.asarray(averaging @ features.reshape(d, h * w).T, dtype=np.float32)
     norms = np.linalg.norm(pooled, axis=1, keepdims=True)
     return seg, pooled / np.maximum(norms, 1e-12)
 
