@@ -17,8 +17,8 @@ from tests import tiny_models as tm
 
 
 @pytest.fixture(scope="module")
-def clip_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tm.tiny_clip_folder(tmp_path_factory.mktemp("clip"))
+def clip_dir() -> Path:
+    return tm.shared_folder("clip")
 
 
 @pytest.fixture(scope="module")

@@ -22,8 +22,8 @@ EVERYTHING = AutoMaskOptions(points_per_side=6, points_per_batch=10, pred_iou_th
 
 
 @pytest.fixture(scope="module")
-def sam_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tm.tiny_sam_folder(tmp_path_factory.mktemp("sam"))
+def sam_dir() -> Path:
+    return tm.shared_folder("sam")
 
 
 # --- post-processing against hand-computed cases ---

@@ -9,7 +9,10 @@ a point-prompted decoder to three mask logits and their IoU predictions), enough
 
 from __future__ import annotations
 
+import atexit
 import importlib.util
+import shutil
+import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -242,6 +245,19 @@ def tiny_sam_folder(root: Path) -> Path:
 
     export_sam(str(save_tiny_sam(root / "sam_checkpoint")), root / "sam_onnx")
     return root / "sam_onnx"
+
+
+_SHARED: dict[str, Path] = {}
+
+
+def shared_folder(kind: str) -> Path:
+    """tiny_clip_folder / tiny_sam_folder (kind "clip" / "sam"), exported once per test process and shared by
+    the test modules (exporting is the slow part). Treat it as read-only: copy it before breaking files."""
+    if kind not in _SHARED:
+        root = Path(tempfile.mkdtemp(prefix=f"langsurf-tiny-{kind}-"))
+        atexit.register(shutil.rmtree, root, True)
+        _SHARED[kind] = tiny_clip_folder(root) if kind == "clip" else tiny_sam_folder(root)
+    return _SHARED[kind]
 
 
 def random_image(height: int, width: int, seed: int = 0) -> np.ndarray:

@@ -308,11 +308,29 @@ def load_transformers() -> Any:
     return transformers
 
 
-def from_pretrained(cls: Any, source: str, what: str) -> Any:
-    """cls.from_pretrained(source): a local folder (never the network), else a hub id."""
-    local = Path(source).is_dir()
+def resolve_source(source: str) -> tuple[str, bool]:
+    """(what to pass to from_pretrained, whether it is a local folder). A source that exists or is written
+    like a path (/x, ./x, ../x, ~/x) is a folder and never goes to the network; anything else is a hub id."""
+    path = Path(source).expanduser()
+    if not (path.exists() or source.startswith(("/", ".", "~"))):
+        return source, False
+    if not path.is_dir():
+        raise LangsurfError(f"{source}: checkpoint folder not found; give a folder written by save_pretrained or a hub id")
+    return str(path), True
+
+
+def from_pretrained(cls: Any, source: str, what: str, model_type: str | None = None) -> Any:
+    """cls.from_pretrained(source) for a local folder (never the network) or a hub id; with model_type, the
+    checkpoint's config must be of that type (a SAM folder given as CLIP is refused, not half-loaded)."""
+    from transformers import AutoConfig
+
+    path, local = resolve_source(source)
     try:
-        return cls.from_pretrained(source, local_files_only=local)
+        if model_type is not None:
+            found = AutoConfig.from_pretrained(path, local_files_only=local).model_type
+            if found != model_type:
+                raise LangsurfError(f"{source}: a {found!r} checkpoint, not {what}; give a {what} checkpoint")
+        return cls.from_pretrained(path, local_files_only=local)
     except (OSError, ValueError, KeyError) as e:
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise LangsurfError(
@@ -323,8 +341,9 @@ def from_pretrained(cls: Any, source: str, what: str) -> Any:
 
 def processor_mean_std(transformers: Any, source: str, default: tuple[tuple[float, ...], tuple[float, ...]]):
     """The checkpoint's image normalisation (preprocessor_config.json), else `default`."""
+    path, local = resolve_source(source)
     try:
-        processor = transformers.AutoImageProcessor.from_pretrained(source, local_files_only=Path(source).is_dir())
+        processor = transformers.AutoImageProcessor.from_pretrained(path, local_files_only=local)
         return tuple(processor.image_mean), tuple(processor.image_std)
     except (OSError, ValueError, KeyError, AttributeError, TypeError):
         return default
@@ -344,7 +363,7 @@ def export_clip(source: str, out: Path, input_size: tuple[int, int] | None = Non
     input_size (H, W) sets the vision input and so the dense grid (default: the model's own square size,
     224 x 224 -> 14 x 14 for ViT-B/16)."""
     transformers = load_transformers()
-    model = from_pretrained(transformers.CLIPModel, source, "CLIP").eval()
+    model = from_pretrained(transformers.CLIPModel, source, "CLIP", "clip").eval()
     tokenizer = from_pretrained(transformers.AutoTokenizer, source, "CLIP tokenizer")
     if getattr(tokenizer, "backend_tokenizer", None) is None:
         raise LangsurfError(f"{source}: the tokenizer has no tokenizer.json (fast) form to export")
@@ -360,7 +379,7 @@ def export_clip(source: str, out: Path, input_size: tuple[int, int] | None = Non
 def export_sam(source: str, out: Path, force: bool = False, progress: Progress = no_progress) -> ExportResult:
     """A transformers SAM checkpoint (folder or hub id) -> a SAM folder for `--masks onnx:DIR`."""
     transformers = load_transformers()
-    model = from_pretrained(transformers.SamModel, source, "SAM").eval()
+    model = from_pretrained(transformers.SamModel, source, "SAM", "sam").eval()
     mean, std = processor_mean_std(transformers, source, (IMAGENET_MEAN, IMAGENET_STD))
     return write_sam_folder(SamEncoder(model), SamDecoder(model), model.config.vision_config.image_size, out,
                             mean, std, source, force, progress)

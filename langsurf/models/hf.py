@@ -30,7 +30,7 @@ class HFClipEncoder:
 
     def __init__(self, name_or_dir: str) -> None:
         transformers = load_transformers()
-        model = from_pretrained(transformers.CLIPModel, str(name_or_dir), "CLIP").eval()
+        model = from_pretrained(transformers.CLIPModel, str(name_or_dir), "CLIP", "clip").eval()
         tokenizer = from_pretrained(transformers.AutoTokenizer, str(name_or_dir), "CLIP tokenizer")
         vision = model.config.vision_config
         self.name = f"transformers:{name_or_dir}"
@@ -63,7 +63,7 @@ class HFSamMaskGenerator:
 
     def __init__(self, name_or_dir: str, options: AutoMaskOptions = AutoMaskOptions()) -> None:
         transformers = load_transformers()
-        model = from_pretrained(transformers.SamModel, str(name_or_dir), "SAM").eval()
+        model = from_pretrained(transformers.SamModel, str(name_or_dir), "SAM", "sam").eval()
         self.name = f"transformers:{name_or_dir}"
         self.options = options
         self.input_size = int(model.config.vision_config.image_size)
