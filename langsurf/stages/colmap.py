@@ -115,22 +115,22 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     sizes = _read_sizes(image_files, progress)
     with _pycolmap_quiet(), _workspace(data_dir) as work:
         if source == "photos":
-            imported, registered = _sfm(data_dir, image_files, sizes, config, work, progress)
+            imported = _sfm(data_dir, image_files, sizes, config, work, progress)
         else:
             imported = IMPORTERS[source].load(data_dir, work)
             _check_imported(imported, sizes)
-            registered = len(imported.images)
             if len(imported.points_xyz) == 0:
                 imported = _triangulate(imported, config, work, progress)
         progress("write scene", 0, 1)
         scene = _scene(imported, data_dir, work)
+        scene.validate(str(scene_path))
         _install(work / UNDISTORTED_DIR, data_dir / UNDISTORTED_DIR, work)
         if source == "photos":
             _install(work / "sparse", data_dir / SPARSE_DIR, work)
         scene_format.write(scene_path, scene, inputs=inputs, options=options)
         progress("write scene", 1, 1)
     return ColmapResult(
-        scene_path, source, imported.found, registered, len(scene.points_xyz), imported.mean_reprojection_error,
+        scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), imported.mean_reprojection_error,
         time.perf_counter() - start, skipped=imported.skipped,
     )
 
@@ -273,7 +273,7 @@ def _extract_and_match(database: Path, image_dir: Path, names: list[str], camera
 
 
 def _sfm(data_dir: Path, image_files: list[Path], sizes: dict[Path, tuple[int, int]], config: ColmapConfig,
-         work: Path, progress: Progress) -> tuple[ImportedScene, int]:
+         work: Path, progress: Progress) -> ImportedScene:
     """Structure from motion; the largest model goes to work/sparse, its undistorted twin to work/undistorted."""
     image_dir = data_dir / "images"
     names = [p.relative_to(image_dir).as_posix() for p in image_files]
@@ -326,11 +326,10 @@ def _sfm(data_dir: Path, image_files: list[Path], sizes: dict[Path, tuple[int, i
     undistorted = colmap_model.undistort(sparse, image_dir, work / UNDISTORTED_DIR, registered_names)
     progress("undistort", 1, 1)
     cameras, images, xyz, rgb, err = colmap_model.convert(undistorted)
-    imported = ImportedScene(
+    return ImportedScene(
         "photos", cameras, images, work / UNDISTORTED_DIR / "images", xyz, rgb, err,
         found=len(names), mean_reprojection_error=colmap_model.mean_reprojection_error(rec),
     )
-    return imported, rec.num_reg_images()
 
 
 def check_focal_lengths(rec: pycolmap.Reconstruction, image_dir: Path) -> None:
