@@ -2,8 +2,9 @@
 
 A room (textured tiled floor, four brick or plaster walls, no ceiling) with `objects` textured primitives
 (boxes, spheres, cylinders) of named colours standing on the floor around the origin; at least one colour is
-used by two objects. Cameras stand on two interleaved rings (radius ~3.2 m, heights ~1.45 m and ~2.1 m) and
-look at the scene centre. Images are ray cast with open3d's RaycastingScene (headless), with view-independent
+used by two objects. Cameras stand on a ring around the objects (radius ~3.2 m, `arc` degrees of it, 360 by
+default), their height rising and falling twice around it between ~1.45 m and ~2.1 m, and look at the scene
+centre. Images are ray cast with open3d's RaycastingScene (headless), with view-independent
 shading (albedo x (ambient + sun with hard shadows)) and supersampled anti-aliasing. The seed fixes everything.
 
 World frame: z up, metres, floor at z = 0. Poses: world-to-camera, OpenCV axes (x right, y down, z forward),

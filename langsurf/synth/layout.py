@@ -30,7 +30,7 @@ ROOM_HALF = 4.0  # the walls stand at x, y = +-ROOM_HALF
 ROOM_HEIGHT = 2.8
 PLACEMENT_RADIUS = 1.3  # object centres lie within this distance of the origin
 CAMERA_RADIUS = 3.2
-CAMERA_HEIGHTS = (1.45, 2.1)  # alternate views take the lower and the upper ring
+CAMERA_HEIGHTS = (1.45, 2.1)  # the cameras' height goes up and down twice around the ring, within these
 LOOK_AT = np.array([0.0, 0.0, 0.35])
 HFOV_DEGREES = 56.0
 FLOOR_LAB = np.array([68.0, 2.0, 9.0])  # warm grey
@@ -42,7 +42,7 @@ class SynthConfig:
     """What to generate; everything else is drawn from `seed`."""
 
     seed: int = 0
-    views: int = 24  # cameras on two interleaved rings around and above the objects
+    views: int = 24  # cameras on a ring around and above the objects
     width: int = 320
     height: int = 240
     objects: int = 6  # at least one colour is used by two objects
@@ -213,7 +213,9 @@ def _draw_poses(rng: np.random.Generator, n: int, arc: float) -> list[tuple[np.n
     for k in range(n):
         a = phase + step * (k + rng.uniform(-0.1, 0.1))
         r = CAMERA_RADIUS + rng.uniform(-0.15, 0.15)
-        centre = np.array([r * math.cos(a), r * math.sin(a), CAMERA_HEIGHTS[k % 2] + rng.uniform(-0.08, 0.08)])
+        lo, hi = CAMERA_HEIGHTS
+        z = lo + (hi - lo) * (0.5 - 0.5 * math.cos(2 * (a - phase))) + rng.uniform(-0.05, 0.05)
+        centre = np.array([r * math.cos(a), r * math.sin(a), z])
         poses.append(look_at(centre, LOOK_AT + rng.uniform(-0.1, 0.1, 3)))
     return poses
 

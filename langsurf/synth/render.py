@@ -92,8 +92,12 @@ class Renderer:
         surface = np.where(gid == self._invalid, -1, self._surface_of_geometry[np.minimum(gid, len(self._surface_of_geometry) - 1)])
         t = np.where(surface >= 0, t, 0.0)
         points = origin + t[:, None] * dirs
-        normal = self.surface_normals(points, surface, ans["primitive_normals"].numpy().astype(np.float64))
-        normal = np.where((np.sum(normal * dirs, axis=1) > 0)[:, None], -normal, normal)
+        face = ans["primitive_normals"].numpy().astype(np.float64)
+        face = np.where((np.sum(face * dirs, axis=1) > 0)[:, None], -face, face)
+        normal = self.surface_normals(points, surface, face)
+        # Room planes are seen from inside (flip towards the ray); at grazing rays the analytic normal of a
+        # sphere or cylinder can face away from the camera: the face normal stands in there.
+        normal = np.where((np.sum(normal * dirs, axis=1) > 0)[:, None], face, normal)
         return {"t": t, "surface": surface, "points": points, "normal": normal}
 
     def surface_normals(self, points: np.ndarray, surface: np.ndarray, face: np.ndarray) -> np.ndarray:
