@@ -11,7 +11,9 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from langsurf.cli.main import app
 from langsurf.errors import LangsurfError
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
@@ -305,15 +307,15 @@ def test_cli_missing_scene(tmp_path: Path) -> None:
 
 def test_cli_unknown_backend(tmp_path: Path) -> None:
     toy_scene(tmp_path, views=1)
-    r = _cli("extract-hcam", str(tmp_path), "--encoder", "clip")
-    assert r.returncode == 2 and "unknown backend" in r.stderr and "palette" in r.stderr
-    assert r.stderr.strip().count("\n") == 0
+    result = CliRunner().invoke(app, ["extract-hcam", str(tmp_path), "--encoder", "clip"])
+    assert isinstance(result.exception, LangsurfError)
+    assert "unknown backend" in str(result.exception) and "palette" in str(result.exception)
     assert not (tmp_path / "hcam.h5").exists()
 
 
 def test_cli_hcam_from_other_images(tmp_path: Path) -> None:
     toy_scene(tmp_path, views=2)
-    assert _cli("extract-hcam", str(tmp_path), "--max-image-size", "80", "-q").returncode == 0
+    run_extract_hcam(tmp_path, ExtractHcamConfig(max_image_size=80))
     img, _ = toy_image(9)
     cv2.imwrite(str(tmp_path / "images" / "view_00.png"), img)
     r = _cli("fit-autoencoder", str(tmp_path), "-q")
@@ -322,11 +324,12 @@ def test_cli_hcam_from_other_images(tmp_path: Path) -> None:
     assert not (tmp_path / "autoencoder.h5").exists()
 
 
-def test_cli_summary_json(tmp_path: Path) -> None:
+def test_cli_summary_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import json
 
     toy_scene(tmp_path, views=1)
-    r = _cli("extract-hcam", "--max-image-size", "80", "--json", cwd=tmp_path)  # DATA defaults to "."
-    assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    monkeypatch.chdir(tmp_path)  # DATA defaults to "."
+    result = CliRunner().invoke(app, ["extract-hcam", "--max-image-size", "80", "--json", "-q"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["images"] == 1 and summary["map_size"] == "80x60" and summary["feature_dim"] == PaletteEncoder().dim

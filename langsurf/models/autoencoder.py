@@ -85,11 +85,24 @@ def train(
     epochs = max(1, min(config.epochs, config.max_steps // batches))
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     model.train()
+    threads = torch.get_num_threads()
+    # Batches of 64 x 256 are too small to split: on a busy 2-core machine two threads ran a step 30x slower.
+    torch.set_num_threads(1)
+    try:
+        _epochs(model, x, opt, gen, epochs, batches, config.batch_size, progress)
+    finally:
+        torch.set_num_threads(threads)
+    model.eval()
+    return epochs
+
+
+def _epochs(model: LangAutoencoder, x: Tensor, opt: torch.optim.Optimizer, gen: torch.Generator, epochs: int,
+            batches: int, batch_size: int, progress: Progress) -> None:
     for epoch in range(epochs):
         order = torch.randperm(len(x), generator=gen)
         total = 0.0
         for b in range(batches):
-            idx = order[b * config.batch_size : (b + 1) * config.batch_size]
+            idx = order[b * batch_size : (b + 1) * batch_size]
             if len(idx) < 2:  # BatchNorm needs two samples
                 continue
             loss = loss_fn(model(x[idx]), x[idx])
@@ -98,8 +111,6 @@ def train(
             opt.step()
             total += loss.item() * len(idx)
         progress("fit autoencoder", epoch + 1, epochs, loss=total / len(x))
-    model.eval()
-    return epochs
 
 
 @torch.no_grad()

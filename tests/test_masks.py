@@ -1,0 +1,74 @@
+"""The built-in classic mask generator and the backend registry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from langsurf.errors import LangsurfError
+from langsurf.models import registry
+from langsurf.models.base import LEVELS
+from langsurf.models.classic_masks import ClassicMaskGenerator
+from langsurf.models.palette import PaletteEncoder
+from langsurf.models.relevancy import iou
+from tests.test_hcam import OBJECTS, toy_image
+
+
+@pytest.fixture(scope="module")
+def generated() -> list[tuple[np.ndarray, dict[str, list[np.ndarray]]]]:
+    gen = ClassicMaskGenerator()
+    return [(gt, gen.generate(img)) for img, gt in (toy_image(seed) for seed in (0, 1))]
+
+
+def test_levels_are_disjoint_bool_masks_from_fine_to_coarse(generated) -> None:
+    for gt, masks in generated:
+        assert set(masks) == set(LEVELS)
+        counts = [len(masks[level]) for level in LEVELS]
+        assert counts[0] >= counts[1] >= counts[2] >= len(OBJECTS) + 1
+        for level in LEVELS:
+            stack = np.stack(masks[level])
+            assert stack.dtype == bool and stack.shape[1:] == gt.shape
+            assert stack.sum(axis=0).max() == 1  # a partition: every pixel in at most one mask
+            assert stack.sum() >= 0.98 * gt.size  # only tiny regions are left out
+
+
+def test_l_masks_are_whole_objects(generated) -> None:
+    for gt, masks in generated:
+        for k in range(len(OBJECTS)):
+            assert max(iou(m, gt == k) for m in masks["l"]) >= 0.85
+
+
+def test_min_area_drops_small_regions() -> None:
+    img, _ = toy_image(0)
+    gen = ClassicMaskGenerator(min_area=0.01)
+    for level, masks in gen.generate(img).items():
+        assert min(m.sum() for m in masks) >= 0.01 * img.shape[0] * img.shape[1]
+
+
+def test_registry_builds_the_builtin_backends() -> None:
+    assert isinstance(registry.make_encoder("palette"), PaletteEncoder)
+    assert isinstance(registry.make_mask_generator("classic"), ClassicMaskGenerator)
+    kinds = {(kind, spec) for kind, spec, _ in registry.BACKENDS}
+    assert {("encoder", "palette"), ("encoder", "onnx:DIR"), ("masks", "classic"), ("masks", "transformers:DIR_OR_ID")} <= kinds
+
+
+@pytest.mark.parametrize("spec", ["clip", "palette:x", "onnx:", "onnx", "transformers:", "classic"])
+def test_registry_rejects_unknown_encoders(spec: str) -> None:
+    with pytest.raises(LangsurfError, match="unknown backend.*palette"):
+        registry.make_encoder(spec)
+
+
+def test_registry_rejects_unknown_mask_generators() -> None:
+    with pytest.raises(LangsurfError, match="--masks 'sam'.*classic"):
+        registry.make_mask_generator("sam")
+
+
+def test_registry_reports_a_missing_backend_module(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "langsurf.models.hf", None)  # makes `import langsurf.models.hf` fail
+    with pytest.raises(LangsurfError, match="transformers backend is not available.*langsurf\\[transformers\\]"):
+        registry.make_encoder("transformers:openai/clip-vit-base-patch16")
+    monkeypatch.setitem(sys.modules, "langsurf.models.onnx_sam", None)
+    with pytest.raises(LangsurfError, match="onnx backend is not available"):
+        registry.make_mask_generator("onnx:/nonexistent")
