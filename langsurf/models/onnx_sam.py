@@ -73,14 +73,12 @@ def upsample_logits(
     resized: tuple[int, int],  # (h, w) of the image inside the padded input
     out: tuple[int, int],  # (H, W) of the original image
 ) -> np.ndarray:
-    """Low-resolution logits -> [K, H, W] float32: bilinear to S x S, crop the padding, bilinear to H x W."""
+    """Low-resolution logits -> [K, H, W] float32, as SAM does: bilinear to S x S, crop the padding, bilinear
+    to H x W. Mask by mask: OpenCV's single-channel resize is several times faster than its many-channel one."""
     result = np.empty((low.shape[0], *out), np.float32)
-    for i in range(0, low.shape[0], 256):  # OpenCV resizes at most 512 channels at once
-        chunk = np.ascontiguousarray(low[i : i + 256].transpose(1, 2, 0), dtype=np.float32)
-        full = cv2.resize(chunk, (size, size), interpolation=cv2.INTER_LINEAR).reshape(size, size, -1)
-        crop = np.ascontiguousarray(full[: resized[0], : resized[1]])
-        img = cv2.resize(crop, (out[1], out[0]), interpolation=cv2.INTER_LINEAR).reshape(*out, -1)
-        result[i : i + 256] = img.transpose(2, 0, 1)
+    for i, logits in enumerate(low.astype(np.float32, copy=False)):
+        full = cv2.resize(logits, (size, size), interpolation=cv2.INTER_LINEAR)
+        result[i] = cv2.resize(full[: resized[0], : resized[1]], (out[1], out[0]), interpolation=cv2.INTER_LINEAR)
     return result
 
 
@@ -113,14 +111,11 @@ def box_nms(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarr
     """Greedy NMS: indices of the kept boxes, best score first; a box is dropped if its IoU with a kept,
     better-scoring box exceeds `threshold`."""
     order = np.argsort(-scores, kind="stable")
-    iou = box_iou(boxes[order], boxes[order])
-    suppressed = np.zeros(len(order), bool)
     keep = []
-    for i in range(len(order)):
-        if suppressed[i]:
-            continue
-        keep.append(order[i])
-        suppressed |= iou[i] > threshold
+    while order.size:
+        best, order = order[0], order[1:]
+        keep.append(best)
+        order = order[box_iou(boxes[best : best + 1], boxes[order])[0] <= threshold]
     return np.asarray(keep, dtype=np.int64)
 
 
