@@ -191,3 +191,38 @@ def test_position_embedding_resampling() -> None:
     torch.testing.assert_close(out[0], pos[0])  # the class token's embedding is kept
     constant = torch.ones(17, 8)
     torch.testing.assert_close(resample_position_embedding(constant, (3, 5)), torch.ones(16, 8))
+
+
+class _HalvesMasks:
+    """A MaskGenerator stub: s = left/right halves, m = the left half only, l = the whole image."""
+
+    name = "halves"
+
+    def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
+        h, w = image.shape[:2]
+        left = np.zeros((h, w), bool)
+        left[:, : w // 2] = True
+        return {"s": [left, ~left], "m": [left], "l": [np.ones((h, w), bool)]}
+
+
+def test_onnx_features_through_hcam_pooling(clip_dir: Path) -> None:
+    """The ONNX encoder feeds extract-hcam's eq. 3 pooling: each segment's feature is the normalised mean of
+    the dense features, upsampled to the image, over its mask (computed here with OpenCV's resize)."""
+    import cv2
+
+    from langsurf.stages.extract_hcam import extract_image
+
+    encoder = OnnxClipEncoder(clip_dir)
+    image = tm.random_image(48, 64, seed=7)
+    seg, pooled = extract_image(image, encoder, _HalvesMasks())
+    dense = encoder.encode_image(image)
+    up = np.stack([cv2.resize(c, (64, 48), interpolation=cv2.INTER_LINEAR) for c in dense])  # [D, 48, 64]
+    left = _normalised(up[:, :, :32].mean(axis=(1, 2)), 0)
+    right = _normalised(up[:, :, 32:].mean(axis=(1, 2)), 0)
+    whole = _normalised(up.mean(axis=(1, 2)), 0)
+    assert pooled["s"].shape == (2, encoder.dim) and seg["s"].shape == (48, 64)
+    np.testing.assert_allclose(pooled["s"][seg["s"][0, 0]], left, atol=1e-5)
+    np.testing.assert_allclose(pooled["s"][seg["s"][0, -1]], right, atol=1e-5)
+    np.testing.assert_allclose(pooled["m"][0], left, atol=1e-5)
+    assert (seg["m"][:, 32:] == -1).all()
+    np.testing.assert_allclose(pooled["l"][0], whole, atol=1e-5)

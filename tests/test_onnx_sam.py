@@ -73,6 +73,16 @@ def test_sam_pixels_and_upsampling() -> None:
     assert (up[2][:27] < 0.01).all() and up[2].max() < 0.5  # only bilinear bleed at the image's last rows
 
 
+def test_upsampling_equals_torch_interpolate() -> None:
+    """SAM's post-processing in torch (interpolate to S x S, crop, interpolate to H x W) gives the same logits."""
+    low = np.random.default_rng(0).normal(size=(4, 32, 32)).astype(np.float32)
+    for resized, out in [((48, 64), (60, 80)), ((64, 40), (200, 125)), ((64, 64), (20, 20))]:
+        ref = torch.nn.functional.interpolate(torch.from_numpy(low)[None], size=(64, 64), mode="bilinear", align_corners=False)
+        ref = ref[..., : resized[0], : resized[1]]
+        ref = torch.nn.functional.interpolate(ref, size=out, mode="bilinear", align_corners=False)[0]
+        np.testing.assert_allclose(upsample_logits(low, 64, resized, out), ref.numpy(), atol=1e-4)
+
+
 def test_automatic_masks_with_known_decoder() -> None:
     """A fake SAM whose mask k for a point is a square around it: checks grid, filters, NMS and levels."""
     height, width = 40, 80

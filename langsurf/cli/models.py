@@ -52,6 +52,10 @@ def _input_size(value: str | None) -> tuple[int, int] | None:
     return (sizes[0], sizes[-1])
 
 
+def _size(size: int) -> str:
+    return f"{size / 1e6:.1f} MB" if size >= 1e6 else f"{size / 1e3:.1f} kB"
+
+
 @app.command("export")
 def export(
     kind: Annotated[str, typer.Argument(help="clip (dense encoder) or sam (mask generator).")],
@@ -75,6 +79,6 @@ def export(
         else:
             result = export_sam(source, out, force, progress)
     option = "--encoder" if kind == "clip" else "--masks"
-    summary = {"out": result.out, **{f"file {name}": f"{size / 1e6:.2f} MB" for name, size in result.files.items()},
+    summary = {"out": result.out, **{f"file {name}": _size(size) for name, size in result.files.items()},
                "seconds": round(result.seconds, 1), "use with": f"{option} onnx:{result.out}"}
     print_summary(f"exported {kind} from {source}", summary, as_json)
