@@ -158,3 +158,11 @@ def test_model_with_implausible_focal_length_is_rejected(tmp_path) -> None:
         else:
             with pytest.raises(LangsurfError, match="focal length"):
                 check_focal_lengths(rec, tmp_path)
+
+
+def test_transforms_json_with_malformed_matrix(tmp_path, monkeypatch, capsys) -> None:
+    make_transforms(tmp_path, np.random.default_rng(0), 3)
+    meta = json.loads((tmp_path / "transforms.json").read_text())
+    meta["frames"][2]["transform_matrix"] = [[1, 0, 0], [0, 1]]
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    expect_bad_input(monkeypatch, capsys, tmp_path, "frame 2 has a malformed number or matrix")

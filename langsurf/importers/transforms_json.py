@@ -55,9 +55,11 @@ def read_json(data_dir: Path) -> dict[str, Any]:
         raise LangsurfError(f"{path}: expected a JSON object with 'frames'")
     if "frames" not in meta:
         raise LangsurfError(f"{path}: missing key 'frames'")
+    if not isinstance(meta["frames"], list):
+        raise LangsurfError(f"{path}: 'frames' must be a list")
     for i, frame in enumerate(meta["frames"]):
         for key in ("file_path", "transform_matrix"):
-            if key not in frame:
+            if not isinstance(frame, dict) or key not in frame:
                 raise LangsurfError(f"{path}: frame {i} is missing key '{key}'")
     return meta
 
@@ -113,12 +115,15 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
         if image is None:
             skipped += 1
             continue
-        c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
+        try:
+            c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
+            camera = _intrinsics(path, meta, frame, i, image)
+        except (TypeError, ValueError) as e:
+            raise LangsurfError(f"{path}: frame {i} has a malformed number or matrix ({e})") from e
         if c2w.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(c2w)):
             raise LangsurfError(f"{path}: frame {i} transform_matrix must be a finite 4x4 or 3x4 matrix")
         if not is_near_rotation(c2w[:3, :3]):
             raise LangsurfError(f"{path}: frame {i} transform_matrix has no rotation part (it is scaled, sheared or mirrored)")
-        camera = _intrinsics(path, meta, frame, i, image)
         frames.append((image, camera, *c2w_opengl_to_w2c_opencv(c2w)))
     if not frames:
         raise LangsurfError(f"{path}: none of the {len(meta['frames'])} frames' image files exist")
