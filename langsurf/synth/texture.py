@@ -102,7 +102,7 @@ def srgb_to_lab(rgb: tuple[int, int, int]) -> np.ndarray:
 def object_albedo(noise: ValueNoise, p: np.ndarray, lab: np.ndarray) -> np.ndarray:
     """Linear albedo [N, 3] of an object of CIELAB base colour lab [3] at (offset) points p [N, 3]:
     multi-scale blotches and darker speckles, lightness only (about -22..+10 L*)."""
-    L = lab[0] + 10.0 * noise.fbm(p, 3.0, 4) - 10.0 * spots(noise, p, 11.0, 0.3) - 7.0 * spots(noise, p + 5.3, 23.0, 0.3)
+    L = lab[0] + 10.0 * noise.fbm(p, 3.0, 4) - 10.0 * spots(noise, p, 11.0, 0.3) - 7.0 * spots(noise, p + 5.3, 18.0, 0.3)
     return lab_to_linear(L, lab)
 
 
@@ -114,7 +114,7 @@ def floor_albedo(noise: ValueNoise, xy: np.ndarray, lab: np.ndarray, tile: float
     edge = np.minimum(local, 1.0 - local).min(axis=1) * tile
     grout = 1.0 - _smoothstep(0.006, 0.014, edge)
     L = (lab[0] + 24.0 * (noise.cell(ij) - 0.5) + 8.0 * noise.fbm(xy, 2.0, 4) - 25.0 * grout
-         - 18.0 * spots(noise, xy, 35.0, 0.25) + 14.0 * spots(noise, xy + 3.7, 22.0, 0.2))
+         - 18.0 * spots(noise, xy, 28.0, 0.25) + 14.0 * spots(noise, xy + 3.7, 22.0, 0.2))
     return lab_to_linear(L, lab)
 
 
