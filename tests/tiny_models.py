@@ -93,13 +93,14 @@ def save_tiny_clip(folder: Path, seed: int = 0) -> Path:
 
 
 def save_tiny_sam(folder: Path, seed: int = 0) -> Path:
-    """A tiny random transformers SAM checkpoint (64 px input, 8 x 8 embeddings, 32 x 32 mask logits)."""
+    """A tiny random transformers SAM checkpoint (64 px input, 8 x 8 embeddings, 32 x 32 mask logits; windows of
+    3 do not divide 8, so the export covers the padded windowed attention that ViT-B/H's 64 / 14 needs)."""
     import transformers
 
     torch.manual_seed(seed)
     config = transformers.SamConfig(
         vision_config=dict(hidden_size=32, output_channels=32, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=SAM_IMAGE_SIZE, patch_size=8, window_size=4, global_attn_indexes=[1],
+                           image_size=SAM_IMAGE_SIZE, patch_size=8, window_size=3, global_attn_indexes=[1],
                            num_pos_feats=16, mlp_dim=64),
         prompt_encoder_config=dict(hidden_size=32, image_size=SAM_IMAGE_SIZE, patch_size=8),
         mask_decoder_config=dict(hidden_size=32, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32),
