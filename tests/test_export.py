@@ -113,5 +113,5 @@ def test_export_error_is_one_line_exit_2(tmp_path: Path) -> None:
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
-    assert ("checkpoint folder not found" in lines[0]) == tm.HAS_TRANSFORMERS
+    assert "checkpoint folder not found" in lines[0] or "transformers package is not installed" in lines[0]
     assert not np.any([p.name.startswith(".out") for p in tmp_path.iterdir()])

@@ -10,7 +10,6 @@ a point-prompted decoder to three mask logits and their IoU predictions), enough
 from __future__ import annotations
 
 import atexit
-import importlib.util
 import shutil
 import tempfile
 from pathlib import Path
@@ -23,7 +22,17 @@ from tokenizers import Regex, Tokenizer, decoders, normalizers, pre_tokenizers
 from tokenizers.models import BPE
 from torch import nn
 
-HAS_TRANSFORMERS = importlib.util.find_spec("transformers") is not None
+
+
+def _has_transformers() -> bool:
+    try:
+        import transformers  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+HAS_TRANSFORMERS = _has_transformers()
 
 BOS, EOS = "<|startoftext|>", "<|endoftext|>"
 WORDS = ("a", "photo", "of", "the", "red", "green", "blue", "cat", "bowl", "ramen")
