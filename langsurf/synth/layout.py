@@ -29,6 +29,7 @@ PRIMITIVES = ("box", "sphere", "cylinder")
 ROOM_HALF = 4.0  # the walls stand at x, y = +-ROOM_HALF
 ROOM_HEIGHT = 2.8
 PLACEMENT_RADIUS = 1.3  # object centres lie within this distance of the origin
+SAME_COLOUR_APART = 1.4  # minimum distance of two objects of one colour, so that few views see them touch
 CAMERA_RADIUS = 3.2
 CAMERA_HEIGHTS = (1.45, 2.1)  # the cameras' height goes up and down twice around the ring, within these
 LOOK_AT = np.array([0.0, 0.0, 0.35])
@@ -138,12 +139,14 @@ def _draw_instances(rng: np.random.Generator, n: int) -> list[Instance]:
     for attempt in range(1000):
         shapes = [_draw_shape(rng, scale=1.0 - 0.0004 * attempt) for _ in range(n)]
         placed: list[tuple[np.ndarray, float]] = []
-        for _, size, _ in shapes:
+        for k, (_, size, _) in enumerate(shapes):
             reach = 0.5 * math.hypot(size[0], size[1])
             for _ in range(200):
                 r, a = PLACEMENT_RADIUS * math.sqrt(rng.uniform()), rng.uniform(0, 2 * math.pi)
                 xy = np.array([r * math.cos(a), r * math.sin(a)])
-                if all(np.linalg.norm(xy - q) > reach + s + 0.12 for q, s in placed):
+                gaps = [np.linalg.norm(xy - q) - reach - s for q, s in placed]
+                same = [np.linalg.norm(xy - placed[j][0]) for j in range(len(placed)) if colours[j] == colours[k]]
+                if all(g > 0.12 for g in gaps) and all(d > SAME_COLOUR_APART for d in same):
                     placed.append((xy, reach))
                     break
             else:
