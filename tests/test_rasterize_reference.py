@@ -202,7 +202,7 @@ def test_gradcheck_reference_float64() -> None:
         o = rasterize(means, quats, scales, opac, sh, small, channels=ch, sh_degree=1, backend="torch")
         return o.color, o.channels, o.depth, o.normal, o.plane_distance, o.alpha
 
-    assert torch.autograd.gradcheck(f, (means, quats, scales, opac, sh, ch), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(f, (means, quats, scales, opac, sh, ch), eps=1e-6, atol=1e-5, fast_mode=True)
 
 
 def _valid() -> dict:

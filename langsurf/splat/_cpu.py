@@ -1,8 +1,168 @@
-"""The compiled CPU backend (C++/OpenMP kernel in csrc/), JIT-built on first use."""
+"""The compiled CPU backend: `csrc/rasterize.cpp`, JIT-built with torch.utils.cpp_extension on first use.
+
+The build is cached under $LANGSURF_CACHE (default ~/.cache/langsurf)/torch_extensions, keyed by the source,
+the flags, torch's version and this CPU (it is built with -march=native where the compiler accepts it). If no
+C++ compiler works, `available()` is False, a warning says why once, and `rasterize(backend="auto")` falls back
+to the PyTorch reference.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import os
+import platform
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import Tensor
+
+from langsurf.errors import LangsurfError
+from langsurf.splat.rasterize import RenderCamera, RenderOutput
+
+_SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
+_BASE_FLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-Wno-psabi", "-DNDEBUG"]
+_module: ModuleType | None = None
+_error: str | None = None
+
+
+def _cache_dir() -> Path:
+    root = Path(os.environ.get("LANGSURF_CACHE", Path.home() / ".cache" / "langsurf"))
+    return root / "torch_extensions"
+
+
+def _machine_key() -> str:
+    """Distinguishes CPUs, so a -march=native build is never loaded on another processor."""
+    info = platform.machine() + torch.__version__
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features", "model name")):
+                info += line
+                break
+    except OSError:
+        info += platform.processor()
+    return hashlib.sha1(info.encode()).hexdigest()[:10]
+
+
+def _native_flags() -> list[str]:
+    """-march=native where the compiler accepts it (gcc on x86-64 and ARM does), else nothing."""
+    import subprocess
+
+    from torch.utils.cpp_extension import get_cxx_compiler
+
+    try:
+        probe = subprocess.run(
+            [get_cxx_compiler(), "-march=native", "-x", "c++", "-E", "-"], input="", capture_output=True, timeout=60
+        )
+    except (OSError, subprocess.SubprocessError):
+        return []
+    return ["-march=native"] if probe.returncode == 0 else []
+
+
+def _build() -> ModuleType:
+    from torch.utils import cpp_extension
+
+    arch = _native_flags()
+    name = f"langsurf_raster_{_machine_key()}"
+    build_dir = _cache_dir() / name
+    build_dir.mkdir(parents=True, exist_ok=True)
+    return cpp_extension.load(
+        name=name,
+        sources=[str(_SOURCE)],
+        extra_cflags=_BASE_FLAGS + arch,
+        extra_ldflags=["-fopenmp"],
+        build_directory=str(build_dir),
+        verbose=False,
+    )
+
+
+def extension() -> ModuleType:
+    """The compiled kernel module (built on the first call); LangsurfError if it cannot be built."""
+    global _module, _error
+    if _module is None and _error is None:
+        try:
+            _module = _build()
+        except Exception as exc:  # no compiler / failed build surface as several exception types
+            _error = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+    if _module is None:
+        raise LangsurfError(
+            f"the cpu rasterizer could not be built ({_error}): install a C++ compiler (g++) "
+            "or use --backend torch"
+        )
+    return _module
+
 
 def available() -> bool:
-    """True when the C++ kernel builds and loads here."""
-    return False
+    """True when the C++ kernel builds and loads here (warns once, with the reason, when it does not)."""
+    try:
+        extension()
+        return True
+    except LangsurfError as exc:
+        if not getattr(available, "_warned", False):
+            warnings.warn(f"{exc}; falling back to the PyTorch reference rasterizer", stacklevel=2)
+            available._warned = True  # type: ignore[attr-defined]
+        return False
+
+
+class _Rasterize(torch.autograd.Function):
+    """Forward and backward both in C++; the anchor input receives dL/d(means2d)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, colors, channels, anchor, background, camera, sh_degree):
+        ext = extension()
+        args = (camera.viewmat, camera.K, int(camera.width), int(camera.height), float(camera.near), float(camera.far))
+        out = ext.forward(means, quats, scales, opacities, colors, channels, background, *args, sh_degree)
+        color, chan, alpha, depth, normal, plane, means2d, radii, geom, feats, offsets, ids, tfinal, last = out
+        ctx.save_for_backward(means, quats, scales, opacities, colors, channels, background, geom, feats, offsets, ids, tfinal, last)
+        ctx.args = args
+        ctx.sh_degree = sh_degree
+        ctx.mark_non_differentiable(means2d, radii)
+        ctx.set_materialize_grads(False)
+        return color, chan, alpha, depth, normal, plane, means2d, radii
+
+    @staticmethod
+    def backward(ctx, g_color, g_chan, g_alpha, g_depth, g_normal, g_plane, _g_means2d, _g_radii):
+        means, quats, scales, opacities, colors, channels, background, *state = ctx.saved_tensors
+        grads = [None if g is None else g.contiguous() for g in (g_color, g_chan, g_alpha, g_depth, g_normal, g_plane)]
+        dmeans, dquats, dscales, dopac, dcolors, dchan, dmeans2d = extension().backward(
+            means, quats, scales, opacities, colors, channels, background, *ctx.args, ctx.sh_degree, *state, grads
+        )
+        return dmeans, dquats, dscales, dopac, dcolors, dchan, dmeans2d, None, None, None
+
+
+def rasterize(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4]
+    scales: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    colors: Tensor,  # [N, 3] or [N, K, 3]
+    camera: RenderCamera,
+    channels: Tensor | None,  # [N, C]
+    background: Tensor,  # [3]
+    sh_degree: int | None,
+) -> RenderOutput:
+    """Same inputs and outputs as `rasterize.rasterize` (validated there), computed by the C++ kernel."""
+    n = means.shape[0]
+    given_channels = channels is not None
+    if channels is None:
+        channels = means.new_zeros(n, 0)
+    tensors = [t.contiguous() for t in (means, quats, scales, opacities, colors, channels)]
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+    # A leaf that receives dL/d(means2d) in backward; it is filled with the projected means after the forward.
+    anchor = means.new_zeros(n, 2, requires_grad=needs_grad)
+    color, chan, alpha, depth, normal, plane, means2d, radii = _Rasterize.apply(
+        *tensors, anchor, background.detach().contiguous(), camera, -1 if sh_degree is None else sh_degree
+    )
+    with torch.no_grad():
+        anchor.copy_(means2d)
+    return RenderOutput(
+        color=color,
+        channels=chan if given_channels else None,
+        alpha=alpha,
+        depth=depth,
+        normal=normal,
+        plane_distance=plane,
+        means2d=anchor,
+        radii=radii,
+    )

@@ -98,13 +98,23 @@ def project(
         k = 2.0 * torch.log(torch.clamp_min(opacities * 255.0, 1.0))
         extents = torch.stack([torch.sqrt(k * a), torch.sqrt(k * c)], -1)
 
+    n, plane = surface_normals(means_c, rot, scales, R)
+    return Projected(means2d, conics, means_c[:, 2], radii, extents, n, plane)
+
+
+def surface_normals(
+    means_c: Tensor,  # [N, 3] camera space
+    rot: Tensor,  # [N, 3, 3] world rotations of the Gaussians
+    scales: Tensor,  # [N, 3]
+    R: Tensor,  # [3, 3] world-to-camera rotation
+) -> tuple[Tensor, Tensor]:
+    """PGSR geometry: camera-space normal of the shortest axis facing the camera [N, 3], and |n · μ_cam| [N]."""
     shortest = scales.argmin(dim=-1)
     axis = torch.gather(rot, 2, shortest[:, None, None].expand(-1, 3, 1))[:, :, 0]
     n = axis @ R.T
     flip = torch.where((n * means_c).sum(-1) > 0, -1.0, 1.0).to(n.dtype)
     n = n * flip[:, None]
-    plane = (n * means_c).sum(-1).abs()
-    return Projected(means2d, conics, means_c[:, 2], radii, extents, n, plane)
+    return n, (n * means_c).sum(-1).abs()
 
 
 def rasterize(

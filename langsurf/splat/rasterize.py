@@ -162,14 +162,23 @@ def _validate(
             raise LangsurfError(f"{name} must be a floating-point tensor, got {t.dtype}")
         if t.dtype != means.dtype or t.device != means.device:
             raise LangsurfError(f"{name} is {t.dtype} on {t.device}, but means is {means.dtype} on {means.device}")
-        if not bool(torch.isfinite(t).all()):
+    # One reduction per tensor and a single device sync: validation must stay cheap next to rendering.
+    names = list(expected)
+    with torch.no_grad():
+        stats = [t.sum() for t, _ in expected.values()]  # NaN and inf survive a sum
+        if n > 0:
+            stats += [scales.min(), *torch.aminmax(opacities), (quats * quats).matmul(quats.new_ones(4)).min()]
+        values = torch.stack([v.to(torch.float64) for v in stats]).tolist()
+    for name, total in zip(names, values):
+        if not math.isfinite(total):
             raise LangsurfError(f"{name} contains NaN or infinite values: check the optimisation (learning rate)")
     if n > 0:
-        if bool((scales < 0).any()):
+        smin, omin, omax, qmin = values[len(names) :]
+        if smin < 0:
             raise LangsurfError("scales must be activated (>= 0): pass exp(log_scales)")
-        if bool(((opacities < 0) | (opacities > 1)).any()):
+        if omin < 0 or omax > 1:
             raise LangsurfError("opacities must be activated (in [0, 1]): pass sigmoid(logits)")
-        if bool((quats.norm(dim=-1) == 0).any()):
+        if qmin == 0:
             raise LangsurfError("quats contains a zero quaternion: rotations need a non-zero wxyz quaternion")
     viewmat, K = camera.viewmat, camera.K
     if tuple(viewmat.shape) != (4, 4) or tuple(K.shape) != (3, 3):

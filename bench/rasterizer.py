@@ -1,0 +1,144 @@
+"""Rasterizer benchmark: forward and forward+backward time per backend, N, resolution and channel count.
+
+    .venv/bin/python bench/rasterizer.py                    # the full table (cpu everywhere, torch on a subset)
+    .venv/bin/python bench/rasterizer.py --n 30000 --size 320x240 --channels 12 --runs 21
+    .venv/bin/python bench/rasterizer.py --json              # rows as one JSON list on the last line
+    LANGSURF_RASTER_PROFILE=1 .venv/bin/python bench/rasterizer.py --n 30000 --size 320x240 --channels 12 --backends cpu
+
+Scene: a fixed random set of Gaussians in front of the camera, with sizes and opacities like a trained 3DGS
+scene (log-normal scales with one flat axis, so a few pixels to a few tens of pixels on screen; opacities
+spread over (0, 1) with many nearly opaque), SH degree 3 colours; the 640x480 view is the same view at twice
+the focal length. "C" counts blended channels: 3 = RGB only, 12 = RGB + 9 extra; depth, normal and plane
+distance are always rendered on top. The loss is a fixed random linear function of every output, so every
+gradient path runs. Times are medians over --runs after --warmup runs; the machine is shared, so they are noisy.
+The torch reference is slow: by default it is timed only at N <= --torch-max-n and 320x240.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+
+from langsurf.splat.rasterize import RenderCamera, rasterize
+
+
+def make_scene(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    z = 2.0 + 6.0 * torch.rand(n, generator=g)
+    # Spread over the view of a 320x240 camera with f = 300 (x/z within +-0.53, y/z within +-0.4), a bit beyond.
+    x = (torch.rand(n, generator=g) * 2 - 1) * 0.6 * z
+    y = (torch.rand(n, generator=g) * 2 - 1) * 0.45 * z
+    means = torch.stack([x, y, z], -1)
+    log_s = torch.randn(n, 3, generator=g) * 0.5 + torch.log(torch.tensor(0.012)) + torch.log(z)[:, None] * 0.5
+    log_s[:, 2] -= 1.5  # flat, surface-like
+    scales = torch.exp(log_s)
+    quats = torch.randn(n, 4, generator=g)
+    opacities = torch.sigmoid(torch.randn(n, generator=g) * 2.0 + 0.5)
+    sh = torch.randn(n, 16, 3, generator=g) * 0.2
+    sh[:, 0] = torch.rand(n, 3, generator=g) * 2 - 1
+    channels = torch.randn(n, 9, generator=g)
+    return dict(means=means, quats=quats, scales=scales, opacities=opacities, sh=sh, channels=channels)
+
+
+def make_camera(width: int, height: int) -> RenderCamera:
+    f = 300.0 * width / 320.0
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+    return RenderCamera(torch.eye(4), K, width, height)
+
+
+def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, runs: int, warmup: int) -> dict:
+    params = {k: v.clone().requires_grad_() for k, v in scene.items()}
+    extra = params["channels"][:, : channels - 3] if channels > 3 else None
+
+    def forward():
+        return rasterize(
+            params["means"], params["quats"], params["scales"], params["opacities"], params["sh"], camera,
+            channels=extra, sh_degree=3, backend=backend,
+        )  # fmt: skip
+
+    out = forward()
+    names = ["color", "alpha", "depth", "normal", "plane_distance"] + (["channels"] if extra is not None else [])
+    g = torch.Generator().manual_seed(1)
+    weights = {k: torch.randn(getattr(out, k).shape, generator=g) for k in names}
+
+    def loss(o):
+        return sum((getattr(o, k) * weights[k]).sum() for k in names)
+
+    fwd, fwdbwd = [], []
+    for i in range(warmup + runs):
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            forward()
+            t1 = time.perf_counter()
+        for p in params.values():
+            p.grad = None
+        t2 = time.perf_counter()
+        loss(forward()).backward()
+        t3 = time.perf_counter()
+        if i >= warmup:
+            fwd.append((t1 - t0) * 1e3)
+            fwdbwd.append((t3 - t2) * 1e3)
+    return dict(
+        backend=backend,
+        n=int(scene["means"].shape[0]),
+        width=camera.width,
+        height=camera.height,
+        channels=channels,
+        forward_ms=round(statistics.median(fwd), 2),
+        forward_backward_ms=round(statistics.median(fwdbwd), 2),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[10_000, 30_000, 100_000])
+    ap.add_argument("--size", nargs="+", default=["320x240", "640x480"])
+    ap.add_argument("--channels", type=int, nargs="+", default=[3, 12])
+    ap.add_argument("--backends", nargs="+", default=["cpu", "torch"])
+    ap.add_argument("--runs", type=int, default=11)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--torch-max-n", type=int, default=30_000, help="time the torch reference only up to this N")
+    ap.add_argument("--torch-sizes", nargs="+", default=["320x240"], help="sizes at which the reference is timed")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    ap.add_argument("--json", action="store_true", help="print the rows as one JSON list on the last line")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    rows = []
+    print(f"threads={torch.get_num_threads()}  runs={args.runs} (median)  warmup={args.warmup}", file=sys.stderr)
+    header = f"{'backend':8} {'N':>7} {'size':>8} {'C':>3} {'forward ms':>11} {'fwd+bwd ms':>11} {'speed-up':>9}"
+    print(header)
+    for n in args.n:
+        scene = make_scene(n)
+        for size in args.size:
+            w, h = (int(v) for v in size.split("x"))
+            cam = make_camera(w, h)
+            for c in args.channels:
+                base = None
+                for be in args.backends:
+                    if be == "torch" and (n > args.torch_max_n or size not in args.torch_sizes):
+                        continue
+                    runs, warm = (3, 1) if be == "torch" else (args.runs, args.warmup)
+                    row = time_case(be, scene, cam, c, runs, warm)
+                    rows.append(row)
+                    if be == "torch":
+                        base = row
+                    print(f"{be:8} {n:>7} {size:>8} {c:>3} {row['forward_ms']:>11.2f} {row['forward_backward_ms']:>11.2f}", flush=True)
+                if base is not None:
+                    for row in rows:
+                        if row["backend"] != "torch" and (row["n"], row["width"], row["channels"]) == (n, w, c):
+                            print(f"  {row['backend']} vs torch: forward x{base['forward_ms'] / row['forward_ms']:.0f}, "
+                                  f"fwd+bwd x{base['forward_backward_ms'] / row['forward_backward_ms']:.0f}")
+    if args.json:
+        print(json.dumps(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,956 @@
+// CPU Gaussian rasterizer: forward and hand-written backward, from the 3D parameters to the images and back.
+//
+// Mirrors langsurf/splat/_torch_impl.py (project, rasterize, _composite) and sh.py (eval_sh) step by step;
+// the semantics are documented in rasterize.py. Phases:
+//   1. project      per Gaussian (parallel): EWA projection, SH colour, normal, plane distance, tile rectangle
+//   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
+//                   filled in depth order (parallel over bands of tile rows)
+//   3. rasterize    per 16x16 tile (parallel, dynamic): a tile row (16 pixels) is one branch-free inner loop
+//                   that gcc vectorises; rows outside a Gaussian's alpha >= 1/255 ellipse are skipped
+//   backward: the same tiles back to front, per-thread gradient buffers (no atomics), then per Gaussian the
+//   backward of the projection, SH and geometry down to means, quats, scales, opacities, colours, channels.
+// Memory is O(pixels + Gaussians + Gaussian-tile pairs x 4 bytes).
+// Templated on float and double; the double path exists for gradcheck and exact comparisons in tests.
+// Set LANGSURF_RASTER_PROFILE=1 to print per-phase times to stderr.
+
+#include <torch/extension.h>
+
+#include <ATen/Parallel.h>
+#include <omp.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <limits>
+#include <mutex>
+#include <optional>
+#include <type_traits>
+#include <vector>
+
+namespace {
+
+constexpr int TILE = 16;
+constexpr int TILE_PX = TILE * TILE;
+constexpr int GEOM = 8;  // per-Gaussian record: mx, my, conic A, B, C, opacity, k = 2 ln(255 opacity), ey^2
+constexpr int GRAD_GEOM = 6;  // per-Gaussian screen-space gradient: mx, my, A, B, C, opacity
+constexpr double ALPHA_MIN = 1.0 / 255.0;
+constexpr double ALPHA_MAX = 0.99;
+constexpr double T_MIN = 1e-4;
+constexpr double DILATION = 0.3;
+constexpr double POWER_FLOOR = -30.0;  // exp argument clamp: alpha below it is < 1/255 anyway; avoids denormals
+
+constexpr double SH_C0 = 0.28209479177387814;
+constexpr double SH_C1 = 0.4886025119029199;
+constexpr double SH_C2[5] = {1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
+                             0.5462742152960396};
+constexpr double SH_C3[7] = {-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+                             -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
+
+// One tile row (16 pixels) as a GCC vector: g++ lowers it to whatever SIMD the target has (AVX-512, AVX2,
+// SSE2, NEON) or to scalar code, so no intrinsics are needed. Masks are 0 / -1 per lane.
+template <typename S>
+struct Lanes;
+template <>
+struct Lanes<float> {
+  typedef float V __attribute__((vector_size(TILE * sizeof(float))));
+  typedef int32_t M __attribute__((vector_size(TILE * sizeof(float))));
+};
+template <>
+struct Lanes<double> {
+  typedef double V __attribute__((vector_size(TILE * sizeof(double))));
+  typedef int64_t M __attribute__((vector_size(TILE * sizeof(double))));
+};
+template <typename S>
+using VF = typename Lanes<S>::V;
+template <typename S>
+using VM = typename Lanes<S>::M;
+
+// exp for x in [POWER_FLOOR, 0]: 2^n * p(f), degree-6 polynomial for 2^f on [-0.5, 0.5] (relative error < 1e-7).
+inline VF<float> vexp(VF<float> x) {
+  const VF<float> t = x * 1.4426950408889634f;
+  const VF<float> n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (no -ffast-math, so not folded)
+  const VF<float> f = t - n;
+  VF<float> p = f * 1.4938427e-4f + 1.3392366e-3f;
+  p = p * f + 9.6198982e-3f;
+  p = p * f + 5.5503506e-2f;
+  p = p * f + 2.4022636e-1f;
+  p = p * f + 6.9314718e-1f;
+  p = p * f + 1.0f;
+  const VM<float> bits = (__builtin_convertvector(n, VM<float>) + 127) << 23;
+  return p * (VF<float>)bits;
+}
+inline VF<double> vexp(VF<double> x) {
+  VF<double> r;
+  for (int l = 0; l < TILE; ++l) r[l] = std::exp(x[l]);
+  return r;
+}
+
+template <typename V>
+inline bool any_lane(V m) {
+  uint64_t words[sizeof(V) / 8];
+  std::memcpy(words, &m, sizeof(V));
+  uint64_t any = 0;
+  for (uint64_t w : words) any |= w;
+  return any != 0;
+}
+
+// Does the row segment [first, last] of pixel centres meet the ellipse's chord on this row, which has this centre
+// and squared half-width? Conservative (a small margin), so only rows without any alpha >= 1/255 are skipped.
+template <typename S>
+inline bool row_hits_ellipse(S centre, S half2, S first, S last) {
+  const S left = first - centre - S(1e-2), right = centre - last - S(1e-2);
+  const S h2 = half2 * S(1.0002) + S(1e-4);
+  return !((left > 0 && left * left > h2) || (right > 0 && right * right > h2) || half2 < S(-1e-4));
+}
+
+template <typename S>
+inline S lane_sum(VF<S> v) {
+  S t[TILE];
+  std::memcpy(t, &v, sizeof(t));
+  for (int w = TILE / 2; w > 0; w /= 2)
+    for (int l = 0; l < w; ++l) t[l] += t[l + w];
+  return t[0];
+}
+
+bool profiling() {
+  static const bool on = [] {
+    const char* v = std::getenv("LANGSURF_RASTER_PROFILE");
+    return v != nullptr && v[0] != '\0' && v[0] != '0';
+  }();
+  return on;
+}
+
+struct Timer {
+  using clock = std::chrono::steady_clock;
+  clock::time_point t0 = clock::now();
+  std::vector<std::pair<const char*, double>> laps;
+  void lap(const char* name) {
+    if (!profiling()) return;
+    auto t = clock::now();
+    laps.emplace_back(name, std::chrono::duration<double, std::milli>(t - t0).count());
+    t0 = t;
+  }
+  void report(const char* what) const {
+    if (!profiling()) return;
+    std::fprintf(stderr, "[langsurf raster %s]", what);
+    for (auto& l : laps) std::fprintf(stderr, " %s %.3f ms", l.first, l.second);
+    std::fprintf(stderr, "\n");
+  }
+};
+
+template <typename S>
+struct Camera {
+  S R[9], t[3], fx, fy, cx, cy, near, far, campos[3];
+  int W, H, tiles_x, tiles_y;
+  S lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg;
+
+  Camera(const torch::Tensor& viewmat, const torch::Tensor& K, int64_t width, int64_t height, double near_,
+         double far_) {
+    auto v = viewmat.to(torch::kDouble).contiguous();
+    auto k = K.to(torch::kDouble).contiguous();
+    const double* vp = v.data_ptr<double>();
+    const double* kp = k.data_ptr<double>();
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 3; ++j) R[3 * i + j] = static_cast<S>(vp[4 * i + j]);
+      t[i] = static_cast<S>(vp[4 * i + 3]);
+    }
+    for (int i = 0; i < 3; ++i) campos[i] = -(R[i] * t[0] + R[3 + i] * t[1] + R[6 + i] * t[2]);
+    fx = static_cast<S>(kp[0]);
+    fy = static_cast<S>(kp[4]);
+    cx = static_cast<S>(kp[2]);
+    cy = static_cast<S>(kp[5]);
+    W = static_cast<int>(width);
+    H = static_cast<int>(height);
+    near = static_cast<S>(near_);
+    far = static_cast<S>(far_);
+    tiles_x = (W + TILE - 1) / TILE;
+    tiles_y = (H + TILE - 1) / TILE;
+    lim_x_pos = (S(W) - cx) / fx + S(0.3) * (S(0.5) * S(W) / fx);
+    lim_x_neg = cx / fx + S(0.3) * (S(0.5) * S(W) / fx);
+    lim_y_pos = (S(H) - cy) / fy + S(0.3) * (S(0.5) * S(H) / fy);
+    lim_y_neg = cy / fy + S(0.3) * (S(0.5) * S(H) / fy);
+  }
+};
+
+// Inputs of one call, as raw pointers.
+template <typename S>
+struct Params {
+  const S *means, *quats, *scales, *opac, *colors, *channels, *background;
+  int64_t N;
+  int C, K, sh_degree, F;  // F = 3 + C + 5 blended features: rgb, channels, depth, normal (3), plane distance
+};
+
+template <typename S>
+inline void quat_to_rot(const S* q, S* Rq, S& inv_norm) {
+  const S n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+  inv_norm = S(1) / std::sqrt(n2);
+  const S w = q[0] * inv_norm, x = q[1] * inv_norm, y = q[2] * inv_norm, z = q[3] * inv_norm;
+  Rq[0] = 1 - 2 * (y * y + z * z);
+  Rq[1] = 2 * (x * y - w * z);
+  Rq[2] = 2 * (x * z + w * y);
+  Rq[3] = 2 * (x * y + w * z);
+  Rq[4] = 1 - 2 * (x * x + z * z);
+  Rq[5] = 2 * (y * z - w * x);
+  Rq[6] = 2 * (x * z - w * y);
+  Rq[7] = 2 * (y * z + w * x);
+  Rq[8] = 1 - 2 * (x * x + y * y);
+}
+
+// SH basis (degree <= 3) at unit direction d, and optionally its gradient w.r.t. d ([16][3]).
+template <typename S>
+inline void sh_basis(int degree, const S* d, S* b, S* db) {
+  const S x = d[0], y = d[1], z = d[2];
+  b[0] = S(SH_C0);
+  if (db) std::fill(db, db + 48, S(0));
+  if (degree < 1) return;
+  const S c1 = S(SH_C1);
+  b[1] = -c1 * y;
+  b[2] = c1 * z;
+  b[3] = -c1 * x;
+  if (db) {
+    db[1 * 3 + 1] = -c1;
+    db[2 * 3 + 2] = c1;
+    db[3 * 3 + 0] = -c1;
+  }
+  if (degree < 2) return;
+  const S xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+  b[4] = S(SH_C2[0]) * xy;
+  b[5] = S(SH_C2[1]) * yz;
+  b[6] = S(SH_C2[2]) * (2 * zz - xx - yy);
+  b[7] = S(SH_C2[3]) * xz;
+  b[8] = S(SH_C2[4]) * (xx - yy);
+  if (db) {
+    db[4 * 3 + 0] = S(SH_C2[0]) * y, db[4 * 3 + 1] = S(SH_C2[0]) * x;
+    db[5 * 3 + 1] = S(SH_C2[1]) * z, db[5 * 3 + 2] = S(SH_C2[1]) * y;
+    db[6 * 3 + 0] = -2 * S(SH_C2[2]) * x, db[6 * 3 + 1] = -2 * S(SH_C2[2]) * y, db[6 * 3 + 2] = 4 * S(SH_C2[2]) * z;
+    db[7 * 3 + 0] = S(SH_C2[3]) * z, db[7 * 3 + 2] = S(SH_C2[3]) * x;
+    db[8 * 3 + 0] = 2 * S(SH_C2[4]) * x, db[8 * 3 + 1] = -2 * S(SH_C2[4]) * y;
+  }
+  if (degree < 3) return;
+  b[9] = S(SH_C3[0]) * y * (3 * xx - yy);
+  b[10] = S(SH_C3[1]) * xy * z;
+  b[11] = S(SH_C3[2]) * y * (4 * zz - xx - yy);
+  b[12] = S(SH_C3[3]) * z * (2 * zz - 3 * xx - 3 * yy);
+  b[13] = S(SH_C3[4]) * x * (4 * zz - xx - yy);
+  b[14] = S(SH_C3[5]) * z * (xx - yy);
+  b[15] = S(SH_C3[6]) * x * (xx - 3 * yy);
+  if (db) {
+    db[9 * 3 + 0] = S(SH_C3[0]) * 6 * xy, db[9 * 3 + 1] = S(SH_C3[0]) * (3 * xx - 3 * yy);
+    db[10 * 3 + 0] = S(SH_C3[1]) * yz, db[10 * 3 + 1] = S(SH_C3[1]) * xz, db[10 * 3 + 2] = S(SH_C3[1]) * xy;
+    db[11 * 3 + 0] = -2 * S(SH_C3[2]) * xy, db[11 * 3 + 1] = S(SH_C3[2]) * (4 * zz - xx - 3 * yy),
+                db[11 * 3 + 2] = 8 * S(SH_C3[2]) * yz;
+    db[12 * 3 + 0] = -6 * S(SH_C3[3]) * xz, db[12 * 3 + 1] = -6 * S(SH_C3[3]) * yz,
+                db[12 * 3 + 2] = S(SH_C3[3]) * (6 * zz - 3 * xx - 3 * yy);
+    db[13 * 3 + 0] = S(SH_C3[4]) * (4 * zz - 3 * xx - yy), db[13 * 3 + 1] = -2 * S(SH_C3[4]) * xy,
+                db[13 * 3 + 2] = 8 * S(SH_C3[4]) * xz;
+    db[14 * 3 + 0] = 2 * S(SH_C3[5]) * xz, db[14 * 3 + 1] = -2 * S(SH_C3[5]) * yz,
+                db[14 * 3 + 2] = S(SH_C3[5]) * (xx - yy);
+    db[15 * 3 + 0] = S(SH_C3[6]) * (3 * xx - 3 * yy), db[15 * 3 + 1] = -6 * S(SH_C3[6]) * xy;
+  }
+}
+
+// Everything the projection computes for one Gaussian; the backward recomputes it instead of storing it.
+template <typename S>
+struct ProjOne {
+  bool live = false;
+  int radius = 0;
+  S mc[3], Rq[9], inv_qnorm, M[9], cov_c[9], J[6], tx, ty, a, b, c, det;
+  bool clip_x, clip_y;
+  S mean2d[2], conic[3];
+  int axis;
+  S flip, normal[3], nm;  // nm = n . mean_c after the flip (<= 0); plane distance = |nm|
+  S dir[3], dnorm, basis[16], raw[3];
+};
+
+template <typename S>
+inline void project_one(const Params<S>& P, const Camera<S>& cam, int64_t i, ProjOne<S>& o) {
+  const S* m = P.means + 3 * i;
+  const S* R = cam.R;
+  for (int r = 0; r < 3; ++r) o.mc[r] = R[3 * r] * m[0] + R[3 * r + 1] * m[1] + R[3 * r + 2] * m[2] + cam.t[r];
+  const S x = o.mc[0], y = o.mc[1], z = o.mc[2];
+  if (!(z > cam.near && z < cam.far)) return;
+
+  quat_to_rot(P.quats + 4 * i, o.Rq, o.inv_qnorm);
+  const S* s = P.scales + 3 * i;
+  // M = R_view @ Rq @ diag(s)
+  for (int r = 0; r < 3; ++r)
+    for (int col = 0; col < 3; ++col)
+      o.M[3 * r + col] =
+          (R[3 * r] * o.Rq[col] + R[3 * r + 1] * o.Rq[3 + col] + R[3 * r + 2] * o.Rq[6 + col]) * s[col];
+  for (int r = 0; r < 3; ++r)
+    for (int col = 0; col < 3; ++col)
+      o.cov_c[3 * r + col] =
+          o.M[3 * r] * o.M[3 * col] + o.M[3 * r + 1] * o.M[3 * col + 1] + o.M[3 * r + 2] * o.M[3 * col + 2];
+
+  const S rz = S(1) / z;
+  const S ux = x / z, uy = y / z;
+  o.clip_x = !(ux >= -cam.lim_x_neg && ux <= cam.lim_x_pos);
+  o.clip_y = !(uy >= -cam.lim_y_neg && uy <= cam.lim_y_pos);
+  o.tx = z * std::min(cam.lim_x_pos, std::max(-cam.lim_x_neg, ux));
+  o.ty = z * std::min(cam.lim_y_pos, std::max(-cam.lim_y_neg, uy));
+  o.J[0] = cam.fx * rz, o.J[1] = 0, o.J[2] = -cam.fx * o.tx * rz * rz;
+  o.J[3] = 0, o.J[4] = cam.fy * rz, o.J[5] = -cam.fy * o.ty * rz * rz;
+  // cov2d = J cov_c J^T (J is 2x3)
+  S JC[6];
+  for (int r = 0; r < 2; ++r)
+    for (int col = 0; col < 3; ++col)
+      JC[3 * r + col] = o.J[3 * r] * o.cov_c[col] + o.J[3 * r + 1] * o.cov_c[3 + col] + o.J[3 * r + 2] * o.cov_c[6 + col];
+  o.a = JC[0] * o.J[0] + JC[1] * o.J[1] + JC[2] * o.J[2] + S(DILATION);
+  o.b = JC[0] * o.J[3] + JC[1] * o.J[4] + JC[2] * o.J[5];
+  o.c = JC[3] * o.J[3] + JC[4] * o.J[4] + JC[5] * o.J[5] + S(DILATION);
+  o.det = o.a * o.c - o.b * o.b;
+  if (!(o.det > 0)) return;
+  o.conic[0] = o.c / o.det, o.conic[1] = -o.b / o.det, o.conic[2] = o.a / o.det;
+  o.mean2d[0] = cam.fx * x / z + cam.cx;
+  o.mean2d[1] = cam.fy * y / z + cam.cy;
+
+  const S mid = S(0.5) * (o.a + o.c);
+  const S lam = mid + std::sqrt(std::max(mid * mid - o.det, S(0.1)));
+  const S rad = std::ceil(S(3) * std::sqrt(lam));
+  const S u = o.mean2d[0], v = o.mean2d[1];
+  if (!(u + rad > 0 && u - rad < S(cam.W) && v + rad > 0 && v - rad < S(cam.H))) return;
+  o.radius = static_cast<int>(rad);
+  o.live = true;
+
+  // Normal: the shortest scale axis (first on ties, like torch.argmin), in camera space, facing the camera.
+  o.axis = (s[1] < s[0]) ? 1 : 0;
+  if (s[2] < s[o.axis]) o.axis = 2;
+  S n[3];
+  for (int r = 0; r < 3; ++r)
+    n[r] = R[3 * r] * o.Rq[o.axis] + R[3 * r + 1] * o.Rq[3 + o.axis] + R[3 * r + 2] * o.Rq[6 + o.axis];
+  o.flip = (n[0] * o.mc[0] + n[1] * o.mc[1] + n[2] * o.mc[2]) > 0 ? S(-1) : S(1);
+  for (int r = 0; r < 3; ++r) o.normal[r] = n[r] * o.flip;
+  o.nm = o.normal[0] * o.mc[0] + o.normal[1] * o.mc[1] + o.normal[2] * o.mc[2];
+
+  if (P.sh_degree >= 0) {
+    S d[3];
+    for (int r = 0; r < 3; ++r) d[r] = m[r] - cam.campos[r];
+    o.dnorm = std::max(std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), S(1e-12));
+    for (int r = 0; r < 3; ++r) o.dir[r] = d[r] / o.dnorm;
+    sh_basis(P.sh_degree, o.dir, o.basis, static_cast<S*>(nullptr));
+    const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
+    const S* co = P.colors + static_cast<int64_t>(P.K) * 3 * i;
+    for (int ch = 0; ch < 3; ++ch) {
+      S acc = 0;
+      for (int k = 0; k < nb; ++k) acc += o.basis[k] * co[3 * k + ch];
+      o.raw[ch] = acc + S(0.5);
+    }
+  }
+}
+
+template <typename S>
+struct Workspace {
+  // Sort and bin.
+  std::vector<uint32_t> keys, keys_tmp;
+  std::vector<int32_t> order, order_tmp, live_ids;
+  std::vector<int32_t> rect;  // [N, 4] tile rectangle x0, y0, x1, y1
+  std::vector<S> depth;
+  std::vector<S> grads;  // per-thread backward gradient buffers
+};
+
+template <typename S>
+Workspace<S>& workspace() {
+  static Workspace<S> ws;
+  return ws;
+}
+
+void radix_sort(std::vector<uint32_t>& keys, std::vector<int32_t>& vals, std::vector<uint32_t>& kt,
+                std::vector<int32_t>& vt) {
+  const size_t n = keys.size();
+  kt.resize(n);
+  vt.resize(n);
+  for (int shift = 0; shift < 32; shift += 11) {
+    uint32_t count[2049] = {0};
+    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 2047u) + 1];
+    for (int b = 0; b < 2048; ++b) count[b + 1] += count[b];
+    for (size_t i = 0; i < n; ++i) {
+      const uint32_t b = (keys[i] >> shift) & 2047u;
+      kt[count[b]] = keys[i];
+      vt[count[b]++] = vals[i];
+    }
+    keys.swap(kt);
+    vals.swap(vt);
+  }
+}
+
+template <typename S>
+inline int floor_div_clamped(S v, int lo, int hi) {
+  // floor(v / TILE) clamped to [lo, hi], safe for huge or tiny v
+  const S f = std::floor(v / S(TILE));
+  if (!(f > S(lo))) return lo;
+  if (!(f < S(hi))) return hi;
+  return static_cast<int>(f);
+}
+
+template <typename S>
+std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam, torch::TensorOptions fopt) {
+  Timer timer;
+  auto& ws = workspace<S>();
+  const int64_t N = P.N;
+  const int F = P.F, C = P.C, W = cam.W, H = cam.H;
+  const int ntiles = cam.tiles_x * cam.tiles_y;
+  const int nthreads = at::get_num_threads();
+  auto iopt = torch::TensorOptions().dtype(torch::kInt32);
+
+  auto geom_t = torch::empty({N, GEOM}, fopt);
+  auto feats_t = torch::empty({N, F}, fopt);
+  auto means2d_t = torch::empty({N, 2}, fopt);
+  auto radii_t = torch::empty({N}, iopt);
+  S* geom = geom_t.data_ptr<S>();
+  S* feats = feats_t.data_ptr<S>();
+  S* means2d = means2d_t.data_ptr<S>();
+  int32_t* radii = radii_t.data_ptr<int32_t>();
+  ws.rect.resize(4 * N);
+  ws.depth.resize(N);
+  std::vector<uint8_t> live(N);
+
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+  for (int64_t i = 0; i < N; ++i) {
+    ProjOne<S> o;
+    project_one(P, cam, i, o);
+    radii[i] = o.live ? o.radius : 0;
+    means2d[2 * i] = o.live ? o.mean2d[0] : S(0);
+    means2d[2 * i + 1] = o.live ? o.mean2d[1] : S(0);
+    const S op = P.opac[i];
+    live[i] = 0;
+    if (!o.live || !(op >= S(ALPHA_MIN))) continue;
+    S* g = geom + GEOM * i;
+    const S k = S(2) * std::log(std::max(op * S(255), S(1)));
+    g[0] = o.mean2d[0], g[1] = o.mean2d[1], g[2] = o.conic[0], g[3] = o.conic[1], g[4] = o.conic[2];
+    g[5] = op, g[6] = k, g[7] = k * o.c;
+    // Tile rectangle of the alpha >= 1/255 ellipse's box, with a small margin for rounding.
+    const S ex = std::sqrt(k * o.a) * S(1.001) + S(0.01), ey = std::sqrt(k * o.c) * S(1.001) + S(0.01);
+    int32_t* rc = ws.rect.data() + 4 * i;
+    rc[0] = floor_div_clamped(o.mean2d[0] - ex - S(0.5), 0, cam.tiles_x);
+    rc[1] = floor_div_clamped(o.mean2d[1] - ey - S(0.5), 0, cam.tiles_y);
+    rc[2] = floor_div_clamped(o.mean2d[0] + ex - S(0.5), -1, cam.tiles_x - 1) + 1;
+    rc[3] = floor_div_clamped(o.mean2d[1] + ey - S(0.5), -1, cam.tiles_y - 1) + 1;
+    if (rc[0] >= rc[2] || rc[1] >= rc[3]) continue;
+    live[i] = 1;
+    ws.depth[i] = o.mc[2];
+    S* f = feats + static_cast<int64_t>(F) * i;
+    if (P.sh_degree >= 0) {
+      for (int ch = 0; ch < 3; ++ch) f[ch] = std::max(o.raw[ch], S(0));
+    } else {
+      for (int ch = 0; ch < 3; ++ch) f[ch] = P.colors[3 * i + ch];
+    }
+    for (int ch = 0; ch < C; ++ch) f[3 + ch] = P.channels[static_cast<int64_t>(C) * i + ch];
+    f[3 + C] = o.mc[2];
+    for (int r = 0; r < 3; ++r) f[4 + C + r] = o.normal[r];
+    f[7 + C] = std::abs(o.nm);
+  }
+  timer.lap("project");
+
+  // Depth order of the live Gaussians, ties by index.
+  auto& ids = ws.live_ids;
+  ids.clear();
+  for (int64_t i = 0; i < N; ++i)
+    if (live[i]) ids.push_back(static_cast<int32_t>(i));
+  if constexpr (std::is_same_v<S, float>) {
+    ws.keys.resize(ids.size());
+    for (size_t j = 0; j < ids.size(); ++j) std::memcpy(&ws.keys[j], &ws.depth[ids[j]], 4);  // z > 0: bits sort as uint
+    radix_sort(ws.keys, ids, ws.keys_tmp, ws.order_tmp);
+  } else {
+    std::stable_sort(ids.begin(), ids.end(), [&](int32_t p, int32_t q) { return ws.depth[p] < ws.depth[q]; });
+  }
+  timer.lap("sort");
+
+  // Per-tile lists in depth order; each thread owns a band of tile rows.
+  auto offsets_t = torch::zeros({ntiles + 1}, iopt);
+  int32_t* offsets = offsets_t.data_ptr<int32_t>();
+  const int nlive = static_cast<int>(ids.size());
+  const int32_t* rect = ws.rect.data();
+#pragma omp parallel num_threads(nthreads)
+  {
+    const int nt = omp_get_num_threads(), t = omp_get_thread_num();
+    const int r0 = cam.tiles_y * t / nt, r1 = cam.tiles_y * (t + 1) / nt;
+    for (int j = 0; j < nlive; ++j) {
+      const int32_t* rc = rect + 4 * ids[j];
+      const int y0 = std::max(rc[1], r0), y1 = std::min(rc[3], r1);
+      for (int ty = y0; ty < y1; ++ty)
+        for (int tx = rc[0]; tx < rc[2]; ++tx) ++offsets[ty * cam.tiles_x + tx + 1];
+    }
+  }
+  for (int tIdx = 0; tIdx < ntiles; ++tIdx) offsets[tIdx + 1] += offsets[tIdx];
+  auto tile_ids_t = torch::empty({offsets[ntiles]}, iopt);
+  int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
+#pragma omp parallel num_threads(nthreads)
+  {
+    const int nt = omp_get_num_threads(), t = omp_get_thread_num();
+    const int r0 = cam.tiles_y * t / nt, r1 = cam.tiles_y * (t + 1) / nt;
+    std::vector<int32_t> cursor(offsets + r0 * cam.tiles_x, offsets + r1 * cam.tiles_x);
+    for (int j = 0; j < nlive; ++j) {
+      const int32_t* rc = rect + 4 * ids[j];
+      const int y0 = std::max(rc[1], r0), y1 = std::min(rc[3], r1);
+      for (int ty = y0; ty < y1; ++ty)
+        for (int tx = rc[0]; tx < rc[2]; ++tx) tile_ids[cursor[(ty - r0) * cam.tiles_x + tx]++] = ids[j];
+    }
+  }
+  timer.lap("bin");
+
+  auto color_t = torch::empty({H, W, 3}, fopt);
+  auto chan_t = torch::empty({H, W, C}, fopt);
+  auto alpha_t = torch::empty({H, W}, fopt);
+  auto depth_t = torch::empty({H, W}, fopt);
+  auto normal_t = torch::empty({H, W, 3}, fopt);
+  auto plane_t = torch::empty({H, W}, fopt);
+  auto tfinal_t = torch::empty({H, W}, fopt);
+  auto last_t = torch::empty({H, W}, iopt);
+  S *color = color_t.data_ptr<S>(), *chan = chan_t.data_ptr<S>(), *alpha = alpha_t.data_ptr<S>();
+  S *depth = depth_t.data_ptr<S>(), *normal = normal_t.data_ptr<S>(), *plane = plane_t.data_ptr<S>();
+  S* tfinal = tfinal_t.data_ptr<S>();
+  int32_t* lastp = last_t.data_ptr<int32_t>();
+  const S bg[3] = {P.background[0], P.background[1], P.background[2]};
+
+#pragma omp parallel num_threads(nthreads)
+  {
+    using V = VF<S>;
+    using Mk = VM<S>;
+    std::vector<V> acc(static_cast<size_t>(F) * TILE);  // [F][row] blended features
+    V T[TILE];
+    Mk act[TILE], last[TILE];
+    bool row_alive[TILE];
+    V px;
+#pragma omp for schedule(dynamic, 1)
+    for (int tIdx = 0; tIdx < ntiles; ++tIdx) {
+      const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
+      const int x0 = tx * TILE, y0 = ty * TILE;
+      const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
+      std::fill(acc.begin(), acc.end(), V{} + S(0));
+      for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
+      Mk in_tile;
+      for (int l = 0; l < TILE; ++l) in_tile[l] = l < tw ? -1 : 0;
+      for (int r = 0; r < TILE; ++r) {
+        T[r] = V{} + S(1);
+        last[r] = Mk{} + 0;
+        act[r] = r < th ? in_tile : Mk{} + 0;
+        row_alive[r] = r < th;
+      }
+      const int begin = offsets[tIdx], end = offsets[tIdx + 1];
+      for (int k = begin; k < end; ++k) {
+        if ((k - begin) % 8 == 7) {  // early termination: drop finished rows, stop when all are
+          bool alive = false;
+          for (int r = 0; r < th; ++r) alive |= (row_alive[r] = row_alive[r] && any_lane(act[r]));
+          if (!alive) break;
+        }
+        if (k + 4 < end) __builtin_prefetch(geom + GEOM * static_cast<int64_t>(tile_ids[k + 4]));
+        const int64_t id = tile_ids[k];
+        const S* g = geom + GEOM * id;
+        const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
+        const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
+        const S* f = feats + static_cast<int64_t>(F) * id;
+        const Mk kk = Mk{} + (k - begin + 1);
+        const V dx = px - mx;
+        const V dx2 = dx * dx;
+        for (int r = 0; r < th; ++r) {
+          if (!row_alive[r]) continue;
+          const S dy = S(y0 + r) + S(0.5) - my;
+          const S dy2 = dy * dy;
+          if (dy2 > ey2 * S(1.0001) + S(1e-3)) continue;
+          // x-span of the ellipse A dx^2 + 2 B dx dy + C dy^2 <= k on this row
+          if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, px[0], px[tw - 1])) continue;
+          const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
+          const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
+          V a = op * e;
+          a = a < S(ALPHA_MAX) ? a : S(ALPHA_MAX);
+          Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & act[r];
+          const V Tn = T[r] * (S(1) - a);
+          const Mk stop = ok & (Tn < S(T_MIN));
+          ok &= ~stop;
+          act[r] &= ~stop;
+          const V w = ok ? a * T[r] : S(0);
+          T[r] = ok ? Tn : T[r];
+          last[r] = ok ? kk : last[r];
+          V* ac = acc.data() + r;
+          for (int ch = 0; ch < F; ++ch) ac[ch * TILE] += w * f[ch];
+        }
+      }
+      for (int r = 0; r < th; ++r) {
+        for (int l = 0; l < tw; ++l) {
+          const int64_t o = static_cast<int64_t>(y0 + r) * W + (x0 + l);
+          const S Tp = T[r][l];
+          auto feat = [&](int ch) { return acc[ch * TILE + r][l]; };
+          tfinal[o] = Tp;
+          lastp[o] = static_cast<int32_t>(last[r][l]);
+          alpha[o] = S(1) - Tp;
+          for (int ch = 0; ch < 3; ++ch) color[3 * o + ch] = feat(ch) + Tp * bg[ch];
+          for (int ch = 0; ch < C; ++ch) chan[C * o + ch] = feat(3 + ch);
+          depth[o] = feat(3 + C);
+          for (int r3 = 0; r3 < 3; ++r3) normal[3 * o + r3] = feat(4 + C + r3);
+          plane[o] = feat(7 + C);
+        }
+      }
+    }
+  }
+  timer.lap("raster");
+  timer.report("forward");
+  return {color_t, chan_t, alpha_t, depth_t, normal_t, plane_t, means2d_t, radii_t,
+          geom_t,  feats_t, offsets_t, tile_ids_t, tfinal_t, last_t};
+}
+
+// Backward of the projection for one Gaussian: from d(screen-space record, features) to the 3D parameters.
+template <typename S>
+inline void project_one_backward(const Params<S>& P, const Camera<S>& cam, int64_t i, const S* gg, const S* gf,
+                                 S* dmeans, S* dquats, S* dscales, S* dopac, S* dcolors, S* dchannels) {
+  ProjOne<S> o;
+  project_one(P, cam, i, o);
+  if (!o.live) return;
+  const int C = P.C;
+  const S* R = cam.R;
+  S dmc[3] = {0, 0, 0};
+  S dm[3] = {0, 0, 0};  // direct d/d(world mean), from the SH direction
+  dopac[i] = gg[5];
+
+  // Features: rgb, channels, depth, normal, plane distance.
+  if (P.sh_degree >= 0) {
+    const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
+    S drgb[3];
+    for (int ch = 0; ch < 3; ++ch) drgb[ch] = o.raw[ch] >= S(0) ? gf[ch] : S(0);
+    S* dco = dcolors + static_cast<int64_t>(P.K) * 3 * i;
+    for (int k = 0; k < nb; ++k)
+      for (int ch = 0; ch < 3; ++ch) dco[3 * k + ch] = o.basis[k] * drgb[ch];
+    if (P.sh_degree > 0) {
+      S db[48], basis[16];
+      sh_basis(P.sh_degree, o.dir, basis, db);
+      const S* co = P.colors + static_cast<int64_t>(P.K) * 3 * i;
+      S ddir[3] = {0, 0, 0};
+      for (int k = 1; k < nb; ++k) {
+        const S s = co[3 * k] * drgb[0] + co[3 * k + 1] * drgb[1] + co[3 * k + 2] * drgb[2];
+        for (int r = 0; r < 3; ++r) ddir[r] += s * db[3 * k + r];
+      }
+      const S dd = o.dir[0] * ddir[0] + o.dir[1] * ddir[1] + o.dir[2] * ddir[2];
+      for (int r = 0; r < 3; ++r) dm[r] = (ddir[r] - o.dir[r] * dd) / o.dnorm;
+    }
+  } else {
+    for (int ch = 0; ch < 3; ++ch) dcolors[3 * i + ch] = gf[ch];
+  }
+  for (int ch = 0; ch < C; ++ch) dchannels[static_cast<int64_t>(C) * i + ch] = gf[3 + ch];
+  dmc[2] += gf[3 + C];
+  // plane = |n . mc| (torch's abs: gradient sign(n . mc))
+  const S sgn = o.nm > 0 ? S(1) : (o.nm < 0 ? S(-1) : S(0));
+  const S dplane = gf[7 + C];
+  S dn[3];
+  for (int r = 0; r < 3; ++r) {
+    dn[r] = gf[4 + C + r] + dplane * sgn * o.mc[r];
+    dmc[r] += dplane * sgn * o.normal[r];
+  }
+  // normal = flip * R_view @ Rq[:, axis]
+  S dRq[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+  for (int r = 0; r < 3; ++r)
+    dRq[3 * r + o.axis] = o.flip * (R[r] * dn[0] + R[3 + r] * dn[1] + R[6 + r] * dn[2]);
+
+  // Screen space: mean2d and conic.
+  const S x = o.mc[0], y = o.mc[1], z = o.mc[2];
+  const S rz = S(1) / z, rz2 = rz * rz, rz3 = rz2 * rz;
+  dmc[0] += cam.fx * rz * gg[0];
+  dmc[1] += cam.fy * rz * gg[1];
+  dmc[2] += -cam.fx * x * rz2 * gg[0] - cam.fy * y * rz2 * gg[1];
+  const S det2 = o.det * o.det, a = o.a, b = o.b, c = o.c;
+  const S dA = gg[2], dB = gg[3], dC = gg[4];
+  // conic = (c, -b, a) / det, det = a c - b^2
+  const S da = (-c * c * dA + b * c * dB - b * b * dC) / det2;
+  const S db = (2 * b * c * dA - (o.det + 2 * b * b) * dB + 2 * a * b * dC) / det2;
+  const S dc = (-b * b * dA + a * b * dB - a * a * dC) / det2;
+  // cov2d = J cov_c J^T: G2 = [[da, db/2], [db/2, dc]]; d cov_c = J^T G2 J; dJ = 2 G2 J cov_c
+  const S G2[4] = {da, db * S(0.5), db * S(0.5), dc};
+  const S* J = o.J;
+  S dcov[9];
+  for (int r = 0; r < 3; ++r)
+    for (int col = 0; col < 3; ++col)
+      dcov[3 * r + col] = J[r] * (G2[0] * J[col] + G2[1] * J[3 + col]) + J[3 + r] * (G2[2] * J[col] + G2[3] * J[3 + col]);
+  S JC[6], dJ[6];
+  for (int r = 0; r < 2; ++r)
+    for (int col = 0; col < 3; ++col)
+      JC[3 * r + col] = J[3 * r] * o.cov_c[col] + J[3 * r + 1] * o.cov_c[3 + col] + J[3 * r + 2] * o.cov_c[6 + col];
+  for (int r = 0; r < 2; ++r)
+    for (int col = 0; col < 3; ++col) dJ[3 * r + col] = 2 * (G2[2 * r] * JC[col] + G2[2 * r + 1] * JC[3 + col]);
+  dmc[2] += -cam.fx * rz2 * dJ[0] - cam.fy * rz2 * dJ[4];
+  if (o.clip_x) {
+    dmc[2] += cam.fx * o.tx * rz3 * dJ[2];
+  } else {
+    dmc[0] += -cam.fx * rz2 * dJ[2];
+    dmc[2] += 2 * cam.fx * o.tx * rz3 * dJ[2];
+  }
+  if (o.clip_y) {
+    dmc[2] += cam.fy * o.ty * rz3 * dJ[5];
+  } else {
+    dmc[1] += -cam.fy * rz2 * dJ[5];
+    dmc[2] += 2 * cam.fy * o.ty * rz3 * dJ[5];
+  }
+  // cov_c = M M^T, M = R_view Rq S: dM = 2 dcov M; d(Rq S) = R_view^T dM
+  S dM[9];
+  for (int r = 0; r < 3; ++r)
+    for (int col = 0; col < 3; ++col)
+      dM[3 * r + col] =
+          2 * (dcov[3 * r] * o.M[col] + dcov[3 * r + 1] * o.M[3 + col] + dcov[3 * r + 2] * o.M[6 + col]);
+  const S* s = P.scales + 3 * i;
+  S* ds = dscales + 3 * i;
+  ds[0] = ds[1] = ds[2] = 0;
+  for (int r = 0; r < 3; ++r)
+    for (int col = 0; col < 3; ++col) {
+      const S dRS = R[r] * dM[col] + R[3 + r] * dM[3 + col] + R[6 + r] * dM[6 + col];
+      dRq[3 * r + col] += dRS * s[col];
+      ds[col] += dRS * o.Rq[3 * r + col];
+    }
+  // Rq(q / |q|)
+  const S* q = P.quats + 4 * i;
+  const S w = q[0] * o.inv_qnorm, qx = q[1] * o.inv_qnorm, qy = q[2] * o.inv_qnorm, qz = q[3] * o.inv_qnorm;
+  const S* d = dRq;
+  S dqn[4];
+  dqn[0] = 2 * (-qz * d[1] + qy * d[2] + qz * d[3] - qx * d[5] - qy * d[6] + qx * d[7]);
+  dqn[1] = 2 * (qy * d[1] + qz * d[2] + qy * d[3] - 2 * qx * d[4] - w * d[5] + qz * d[6] + w * d[7] - 2 * qx * d[8]);
+  dqn[2] = 2 * (-2 * qy * d[0] + qx * d[1] + w * d[2] + qx * d[3] + qz * d[5] - w * d[6] + qz * d[7] - 2 * qy * d[8]);
+  dqn[3] = 2 * (-2 * qz * d[0] - w * d[1] + qx * d[2] + w * d[3] - 2 * qz * d[4] + qy * d[5] + qx * d[6] + qy * d[7]);
+  const S qn[4] = {w, qx, qy, qz};
+  const S dot = qn[0] * dqn[0] + qn[1] * dqn[1] + qn[2] * dqn[2] + qn[3] * dqn[3];
+  S* dq = dquats + 4 * i;
+  for (int r = 0; r < 4; ++r) dq[r] = (dqn[r] - qn[r] * dot) * o.inv_qnorm;
+  // mc = R_view m + t
+  S* dmw = dmeans + 3 * i;
+  for (int r = 0; r < 3; ++r) dmw[r] = R[r] * dmc[0] + R[3 + r] * dmc[1] + R[6 + r] * dmc[2] + dm[r];
+}
+
+template <typename S>
+std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& cam, torch::TensorOptions fopt,
+                                         const torch::Tensor& geom_t, const torch::Tensor& feats_t,
+                                         const torch::Tensor& offsets_t, const torch::Tensor& tile_ids_t,
+                                         const torch::Tensor& tfinal_t, const torch::Tensor& last_t,
+                                         const std::vector<torch::Tensor>& grads_in) {
+  Timer timer;
+  auto& ws = workspace<S>();
+  const int64_t N = P.N;
+  const int F = P.F, C = P.C, W = cam.W, H = cam.H;
+  const int ntiles = cam.tiles_x * cam.tiles_y;
+  const int nthreads = at::get_num_threads();
+  const int G = GRAD_GEOM + F;
+  const S* geom = geom_t.data_ptr<S>();
+  const S* feats = feats_t.data_ptr<S>();
+  const int32_t* offsets = offsets_t.data_ptr<int32_t>();
+  const int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
+  const S* tfinal = tfinal_t.data_ptr<S>();
+  const int32_t* lastp = last_t.data_ptr<int32_t>();
+  // Upstream gradients (undefined = zero): color [H,W,3], channels [H,W,C], alpha, depth, normal [H,W,3], plane.
+  auto ptr = [](const torch::Tensor& t) -> const S* { return t.defined() ? t.data_ptr<S>() : nullptr; };
+  const S *g_color = ptr(grads_in[0]), *g_chan = ptr(grads_in[1]), *g_alpha = ptr(grads_in[2]);
+  const S *g_depth = ptr(grads_in[3]), *g_normal = ptr(grads_in[4]), *g_plane = ptr(grads_in[5]);
+  const S bg[3] = {P.background[0], P.background[1], P.background[2]};
+
+  ws.grads.resize(static_cast<size_t>(nthreads) * N * G);
+  S* gbuf_all = ws.grads.data();
+  timer.lap("setup");
+
+#pragma omp parallel num_threads(nthreads)
+  {
+    using V = VF<S>;
+    using Mk = VM<S>;
+    const int t = omp_get_thread_num();
+    S* gbuf = gbuf_all + static_cast<size_t>(t) * N * G;
+    std::fill(gbuf, gbuf + static_cast<size_t>(N) * G, S(0));
+    std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
+    std::vector<V> dfeat(F);
+    V T[TILE], Racc[TILE], dgeo[GRAD_GEOM];
+    Mk last[TILE];
+    int row_last[TILE];
+    V px;
+#pragma omp for schedule(dynamic, 1)
+    for (int tIdx = 0; tIdx < ntiles; ++tIdx) {
+      const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
+      const int x0 = tx * TILE, y0 = ty * TILE;
+      const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
+      int max_last = 0;
+      for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
+      for (int r = 0; r < TILE; ++r) {
+        row_last[r] = 0;
+        for (int l = 0; l < TILE; ++l) {
+          auto gp = [&](int ch) -> S& { return gpix[ch * TILE + r][l]; };
+          if (r < th && l < tw) {
+            const int64_t o = static_cast<int64_t>(y0 + r) * W + (x0 + l);
+            T[r][l] = tfinal[o];
+            last[r][l] = lastp[o];
+            S gbg = g_alpha ? -g_alpha[o] : S(0);
+            for (int ch = 0; ch < 3; ++ch) {
+              gp(ch) = g_color ? g_color[3 * o + ch] : S(0);
+              gbg += gp(ch) * bg[ch];
+            }
+            Racc[r][l] = tfinal[o] * gbg;
+            for (int ch = 0; ch < C; ++ch) gp(3 + ch) = g_chan ? g_chan[C * o + ch] : S(0);
+            gp(3 + C) = g_depth ? g_depth[o] : S(0);
+            for (int r3 = 0; r3 < 3; ++r3) gp(4 + C + r3) = g_normal ? g_normal[3 * o + r3] : S(0);
+            gp(7 + C) = g_plane ? g_plane[o] : S(0);
+            row_last[r] = std::max(row_last[r], lastp[o]);
+          } else {
+            T[r][l] = S(1), last[r][l] = 0, Racc[r][l] = S(0);
+            for (int ch = 0; ch < F; ++ch) gp(ch) = S(0);
+          }
+        }
+        max_last = std::max(max_last, row_last[r]);
+      }
+      const int begin = offsets[tIdx];
+      for (int kk = max_last - 1; kk >= 0; --kk) {
+        if (kk >= 4) __builtin_prefetch(geom + GEOM * static_cast<int64_t>(tile_ids[begin + kk - 4]));
+        const int64_t id = tile_ids[begin + kk];
+        const S* g = geom + GEOM * id;
+        const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
+        const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
+        const S* f = feats + static_cast<int64_t>(F) * id;
+        const V dx = px - mx;
+        const V dx2 = dx * dx;
+        const Mk kv = Mk{} + kk;
+        bool touched = false;
+        for (int r = 0; r < th; ++r) {
+          if (kk >= row_last[r]) continue;
+          const S dy = S(y0 + r) + S(0.5) - my;
+          const S dy2 = dy * dy;
+          if (dy2 > ey2 * S(1.0001) + S(1e-3)) continue;
+          if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, px[0], px[tw - 1])) continue;
+          const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
+          const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
+          const V ae = op * e;
+          const V a = ae < S(ALPHA_MAX) ? ae : S(ALPHA_MAX);
+          const Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < last[r]);
+          if (!any_lane(ok)) continue;
+          if (!touched) {
+            touched = true;
+            std::fill(dfeat.begin(), dfeat.end(), V{} + S(0));
+            for (int q = 0; q < GRAD_GEOM; ++q) dgeo[q] = V{} + S(0);
+          }
+          const V* gpr = gpix.data() + r;
+          V gf = V{} + S(0);
+          for (int ch = 0; ch < F; ++ch) gf += gpr[ch * TILE] * f[ch];
+          const V om = S(1) - a;
+          const V Tb = ok ? T[r] / om : T[r];  // transmittance in front of this Gaussian
+          const V aa = ok ? a : S(0);
+          const V wgt = aa * Tb;
+          const V dal = ok ? Tb * gf - Racc[r] / om : S(0);
+          Racc[r] += wgt * gf;
+          T[r] = Tb;
+          const Mk unclamped = ae <= S(ALPHA_MAX);
+          const V dp = unclamped ? aa * dal : S(0);  // d/d(power)
+          dgeo[0] += (A * dx + B * dy) * dp;
+          dgeo[1] += (Cc * dy + B * dx) * dp;
+          dgeo[2] += S(-0.5) * dx2 * dp;
+          dgeo[3] += -(dx * dy) * dp;
+          dgeo[4] += S(-0.5) * dy2 * dp;
+          dgeo[5] += unclamped ? e * dal : S(0);
+          for (int ch = 0; ch < F; ++ch) dfeat[ch] += wgt * gpr[ch * TILE];
+        }
+        if (!touched) continue;
+        S* out = gbuf + static_cast<size_t>(id) * G;
+        for (int q = 0; q < GRAD_GEOM; ++q) out[q] += lane_sum<S>(dgeo[q]);
+        for (int ch = 0; ch < F; ++ch) out[GRAD_GEOM + ch] += lane_sum<S>(dfeat[ch]);
+      }
+    }
+  }
+  timer.lap("raster");
+
+  auto dmeans_t = torch::zeros({N, 3}, fopt);
+  auto dquats_t = torch::zeros({N, 4}, fopt);
+  auto dscales_t = torch::zeros({N, 3}, fopt);
+  auto dopac_t = torch::zeros({N}, fopt);
+  torch::Tensor dcolors_t = P.sh_degree >= 0 ? torch::zeros({N, P.K, 3}, fopt) : torch::zeros({N, 3}, fopt);
+  auto dchan_t = torch::zeros({N, C}, fopt);
+  auto dmeans2d_t = torch::zeros({N, 2}, fopt);
+  S *dmeans = dmeans_t.data_ptr<S>(), *dquats = dquats_t.data_ptr<S>(), *dscales = dscales_t.data_ptr<S>();
+  S *dopac = dopac_t.data_ptr<S>(), *dcolors = dcolors_t.data_ptr<S>(), *dchan = dchan_t.data_ptr<S>();
+  S* dmeans2d = dmeans2d_t.data_ptr<S>();
+#pragma omp parallel num_threads(nthreads)
+  {
+    std::vector<S> sum(G);
+#pragma omp for schedule(static)
+    for (int64_t i = 0; i < N; ++i) {
+      std::fill(sum.begin(), sum.end(), S(0));
+      for (int t = 0; t < nthreads; ++t) {
+        const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
+        for (int q = 0; q < G; ++q) sum[q] += src[q];
+      }
+      bool any = false;
+      for (int q = 0; q < G; ++q) any |= sum[q] != S(0);
+      if (!any) continue;
+      dmeans2d[2 * i] = sum[0];
+      dmeans2d[2 * i + 1] = sum[1];
+      project_one_backward(P, cam, i, sum.data(), sum.data() + GRAD_GEOM, dmeans, dquats, dscales, dopac, dcolors, dchan);
+    }
+  }
+  timer.lap("project");
+  timer.report("backward");
+  return {dmeans_t, dquats_t, dscales_t, dopac_t, dcolors_t, dchan_t, dmeans2d_t};
+}
+
+template <typename S>
+Params<S> make_params(const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales,
+                      const torch::Tensor& opac, const torch::Tensor& colors, const torch::Tensor& channels,
+                      const torch::Tensor& background, int64_t sh_degree) {
+  Params<S> P;
+  P.means = means.data_ptr<S>();
+  P.quats = quats.data_ptr<S>();
+  P.scales = scales.data_ptr<S>();
+  P.opac = opac.data_ptr<S>();
+  P.colors = colors.data_ptr<S>();
+  P.channels = channels.data_ptr<S>();
+  P.background = background.data_ptr<S>();
+  P.N = means.size(0);
+  P.C = static_cast<int>(channels.size(1));
+  P.sh_degree = static_cast<int>(sh_degree);
+  P.K = sh_degree >= 0 ? static_cast<int>(colors.size(1)) : 1;
+  P.F = 3 + P.C + 5;
+  return P;
+}
+
+std::mutex call_mutex;
+
+void check_inputs(const std::vector<torch::Tensor>& ts) {
+  for (auto& t : ts) {
+    TORCH_CHECK(t.device().is_cpu(), "langsurf cpu rasterizer: tensors must be on the CPU");
+    TORCH_CHECK(t.is_contiguous(), "langsurf cpu rasterizer: tensors must be contiguous");
+    TORCH_CHECK(t.scalar_type() == ts[0].scalar_type(), "langsurf cpu rasterizer: mixed dtypes");
+  }
+}
+
+}  // namespace
+
+std::vector<torch::Tensor> rasterize_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                             torch::Tensor opac, torch::Tensor colors, torch::Tensor channels,
+                                             torch::Tensor background, torch::Tensor viewmat, torch::Tensor K,
+                                             int64_t width, int64_t height, double near, double far,
+                                             int64_t sh_degree) {
+  check_inputs({means, quats, scales, opac, colors, channels, background});
+  std::lock_guard<std::mutex> lock(call_mutex);  // the workspace is shared
+  std::vector<torch::Tensor> out;
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_forward", [&] {
+    auto P = make_params<scalar_t>(means, quats, scales, opac, colors, channels, background, sh_degree);
+    Camera<scalar_t> cam(viewmat, K, width, height, near, far);
+    out = forward_impl<scalar_t>(P, cam, means.options());
+  });
+  return out;
+}
+
+std::vector<torch::Tensor> rasterize_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                              torch::Tensor opac, torch::Tensor colors, torch::Tensor channels,
+                                              torch::Tensor background, torch::Tensor viewmat, torch::Tensor K,
+                                              int64_t width, int64_t height, double near, double far,
+                                              int64_t sh_degree, torch::Tensor geom, torch::Tensor feats,
+                                              torch::Tensor offsets, torch::Tensor tile_ids, torch::Tensor tfinal,
+                                              torch::Tensor last, std::vector<std::optional<torch::Tensor>> upstream) {
+  std::vector<torch::Tensor> grads;  // None (an output not in the loss) becomes an undefined tensor = zero
+  for (auto& g : upstream) grads.push_back(g.has_value() ? *g : torch::Tensor());
+  check_inputs({means, quats, scales, opac, colors, channels, background, geom, feats, tfinal});
+  for (auto& g : grads)
+    if (g.defined()) check_inputs({means, g});
+  std::lock_guard<std::mutex> lock(call_mutex);
+  std::vector<torch::Tensor> out;
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_backward", [&] {
+    auto P = make_params<scalar_t>(means, quats, scales, opac, colors, channels, background, sh_degree);
+    Camera<scalar_t> cam(viewmat, K, width, height, near, far);
+    out = backward_impl<scalar_t>(P, cam, means.options(), geom, feats, offsets, tile_ids, tfinal, last, grads);
+  });
+  return out;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &rasterize_forward, "Gaussian rasterizer forward (CPU)");
+  m.def("backward", &rasterize_backward, "Gaussian rasterizer backward (CPU)");
+}
