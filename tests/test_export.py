@@ -54,6 +54,7 @@ def test_export_clip(checkpoints: dict[str, Path], tmp_path: Path) -> None:
     summary = json.loads(result.output.strip().splitlines()[-1])
     assert summary["use with"] == f"--encoder onnx:{out}"
     assert {"file vision.onnx", "file text.onnx", "file tokenizer.json", "file config.json"} <= set(summary)
+    assert float(summary["onnx vs torch vision.onnx"]) < 1e-4 and float(summary["onnx vs torch text.onnx"]) < 1e-4
     config = json.loads((out / "config.json").read_text())
     assert config["grid"] == [2, 3] and config["image_size"] == [16, 24] and config["source"] == str(checkpoints["clip"])
     features = OnnxClipEncoder(out).encode_image(tm.random_image(30, 40))

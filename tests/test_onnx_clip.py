@@ -177,6 +177,9 @@ def test_config_of_another_kind_or_version(clip_dir: Path, tmp_path: Path) -> No
     (folder / "config.json").write_text(json.dumps({**config, "format_version": 99}))
     with pytest.raises(LangsurfError, match="format_version 99"):
         OnnxClipEncoder(folder)
+    (folder / "config.json").write_text(json.dumps({**config, "grid": [5, 5]}))
+    with pytest.raises(LangsurfError, match=r"vision.onnx: dense_features has shape \[1, 24, 4, 4\], config.json implies \[1, 24, 5, 5\]"):
+        OnnxClipEncoder(folder)
     del config["embed_dim"]
     (folder / "config.json").write_text(json.dumps(config))
     with pytest.raises(LangsurfError, match="lacks embed_dim"):

@@ -80,5 +80,6 @@ def export(
             result = export_sam(source, out, force, progress)
     option = "--encoder" if kind == "clip" else "--masks"
     summary = {"out": result.out, **{f"file {name}": _size(size) for name, size in result.files.items()},
+               **{f"onnx vs torch {name}": f"{error:.1e}" for name, error in result.check.items()},
                "seconds": round(result.seconds, 1), "use with": f"{option} onnx:{result.out}"}
     print_summary(f"exported {kind} from {source}", summary, as_json)

@@ -172,6 +172,23 @@ class ExportResult:
     out: Path
     files: dict[str, int]  # file name -> bytes
     seconds: float
+    check: dict[str, float]  # graph -> max |ONNX Runtime - torch| / max |torch| on the example input
+
+
+def _check(path: Path, module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str]) -> float:
+    """Run the written graph in ONNX Runtime on the export's example input against the torch module: a wrong
+    export is a bug, so it fails here, once, rather than as subtly wrong features later."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = session.run(None, {name: a.numpy() for name, a in zip(inputs, args)})
+    with torch.no_grad():
+        ref = module(*args)
+    ref = [ref] if isinstance(ref, torch.Tensor) else list(ref)
+    error = max(float(abs(g - r.numpy()).max() / max(float(r.abs().max()), 1e-12)) for g, r in zip(got, ref))
+    if error > 1e-3:
+        raise RuntimeError(f"{path.name}: ONNX Runtime differs from torch by {error:.2e} (relative) on the example input")
+    return error
 
 
 def _to_onnx(module: nn.Module, args: tuple[torch.Tensor, ...], path: Path, inputs: list[str], outputs: list[str],
@@ -219,9 +236,9 @@ def _write_config(folder: Path, config: dict[str, Any]) -> None:
     (folder / "config.json").write_text(json.dumps(config, indent=2) + "\n")
 
 
-def _result(out: Path, start: float) -> ExportResult:
+def _result(out: Path, start: float, check: dict[str, float]) -> ExportResult:
     files = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
-    return ExportResult(out=out, files=files, seconds=time.perf_counter() - start)
+    return ExportResult(out=out, files=files, seconds=time.perf_counter() - start, check=check)
 
 
 def write_clip_folder(
@@ -247,12 +264,14 @@ def write_clip_folder(
     vision, text = MaskClipVision(clip, grid), ClipText(clip, eos)
     with _staged_folder(out, force) as folder:
         progress("export clip", 0, 2)
-        pixels = torch.zeros(1, 3, *image_size)
+        pixels = torch.randn(1, 3, *image_size)
         _to_onnx(vision, (pixels,), folder / "vision.onnx", ["pixel_values"], ["dense_features"])
+        check = {"vision.onnx": _check(folder / "vision.onnx", vision, (pixels,), ["pixel_values"])}
         ids = torch.full((1, context_length), pad, dtype=torch.int64)
         ids[0, :2] = torch.tensor([bos, eos])
         progress("export clip", 1, 2)
         _to_onnx(text, (ids,), folder / "text.onnx", ["input_ids"], ["text_embeds"])
+        check["text.onnx"] = _check(folder / "text.onnx", text, (ids,), ["input_ids"])
         progress("export clip", 2, 2)
         tokenizer.save(str(folder / "tokenizer.json"))
         with torch.no_grad():
@@ -262,7 +281,7 @@ def write_clip_folder(
             "image_mean": list(mean), "image_std": list(std), "embed_dim": dim, "context_length": context_length,
             "bos_token_id": bos, "eos_token_id": eos, "pad_token_id": pad, "source": source,
         })
-    return _result(out, start)
+    return _result(out, start, check)
 
 
 def write_sam_folder(
@@ -280,19 +299,22 @@ def write_sam_folder(
     start = time.perf_counter()
     with _staged_folder(out, force) as folder:
         progress("export sam", 0, 2)
-        pixels = torch.zeros(1, 3, image_size, image_size)
+        pixels = torch.randn(1, 3, image_size, image_size)
         _to_onnx(encoder, (pixels,), folder / "encoder.onnx", ["pixel_values"], ["image_embeddings"])
+        check = {"encoder.onnx": _check(folder / "encoder.onnx", encoder, (pixels,), ["pixel_values"])}
         with torch.no_grad():
             embeddings = encoder.eval()(pixels)
         progress("export sam", 1, 2)
         points = torch.rand(3, 2) * image_size
         batch = torch.export.Dim("points", min=1, max=4096)
-        _to_onnx(decoder, (embeddings, points), folder / "decoder.onnx", ["image_embeddings", "point_coords"],
-                 ["masks", "iou_predictions"], dynamic_shapes=({}, {0: batch}))
+        names = ["image_embeddings", "point_coords"]
+        _to_onnx(decoder, (embeddings, points), folder / "decoder.onnx", names, ["masks", "iou_predictions"],
+                 dynamic_shapes=({}, {0: batch}))
+        check["decoder.onnx"] = _check(folder / "decoder.onnx", decoder, (embeddings, torch.rand(5, 2) * image_size), names)
         progress("export sam", 2, 2)
         _write_config(folder, {"kind": "sam", "image_size": image_size, "image_mean": list(mean),
                                "image_std": list(std), "source": source})
-    return _result(out, start)
+    return _result(out, start, check)
 
 
 # --- from a transformers checkpoint ---

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from langsurf.models.onnx_session import check_image, l2_normalize, open_session, read_config
+from langsurf.models.onnx_session import check_image, check_shape, l2_normalize, open_session, read_config
 from langsurf.models.tokenizer import ClipTokenizer
 
 CLIP_KEYS = ("image_size", "grid", "image_mean", "image_std", "embed_dim", "context_length",
@@ -48,9 +48,14 @@ class OnnxClipEncoder:
         self._mean, self._std = tuple(config["image_mean"]), tuple(config["image_std"])
         self._vision = open_session(model_dir / "vision.onnx", {"pixel_values": 4}, {"dense_features": 4}, "clip")
         self._text = open_session(model_dir / "text.onnx", {"input_ids": 2}, {"text_embeds": 2}, "clip")
+        context = int(config["context_length"])
+        check_shape(self._vision, model_dir / "vision.onnx", "pixel_values", (1, 3, *self.input_size), "clip")
+        check_shape(self._vision, model_dir / "vision.onnx", "dense_features", (1, self.dim, *self.grid), "clip")
+        check_shape(self._text, model_dir / "text.onnx", "input_ids", (1, context), "clip")
+        check_shape(self._text, model_dir / "text.onnx", "text_embeds", (1, self.dim), "clip")
         self.tokenizer = ClipTokenizer.from_file(
             model_dir / "tokenizer.json", int(config["bos_token_id"]), int(config["eos_token_id"]),
-            int(config["pad_token_id"]), int(config["context_length"]),
+            int(config["pad_token_id"]), context,
         )
 
     def encode_image(self, image: np.ndarray) -> np.ndarray:

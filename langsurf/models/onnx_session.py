@@ -79,6 +79,15 @@ def _check_io(path: Path, what: str, found: dict[str, int], wanted: dict[str, in
         raise LangsurfError(f"{path}: {what}s are {show(found)}, expected {show(wanted)}; {export_hint(kind)}")
 
 
+def check_shape(session: ort.InferenceSession, path: Path, name: str, expected: tuple[int, ...], kind: str) -> None:
+    """The declared shape of input or output `name` agrees with `expected` where both are fixed numbers (a graph
+    exported for another size than its config.json says)."""
+    declared = next(v.shape for v in [*session.get_inputs(), *session.get_outputs()] if v.name == name)
+    if any(isinstance(d, int) and d != e for d, e in zip(declared, expected)):
+        raise LangsurfError(f"{path}: {name} has shape {list(declared)}, config.json implies {list(expected)}; "
+                            f"{export_hint(kind)}")
+
+
 def l2_normalize(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """x / |x| along `axis` (float32; an all-zero vector stays zero)."""
     x = x.astype(np.float32, copy=False)
