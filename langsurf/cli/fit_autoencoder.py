@@ -14,7 +14,7 @@ from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoen
 def fit_autoencoder(
     data: DataArg = Path("."),
     epochs: Annotated[int, typer.Option(help="Training epochs (LangSplat/paper: 100), cut so that the total stays under --max-steps.")] = 100,
-    max_steps: Annotated[int, typer.Option(help="Cap on the total number of batches: 20000 is about a minute on a 2-core CPU; raise it (or set it very high) on a GPU to run all epochs.")] = 20000,
+    max_steps: Annotated[int, typer.Option(help="Cap on the total number of batches, so that big scenes stay practical on a CPU (a batch takes ~10 ms on 2 cores: 20000 is ~3 min). A 24-view synthetic scene (~4400 segments, 70 batches/epoch) runs all 100 epochs; raise the cap on a GPU.")] = 20000,
     batch_size: Annotated[int, typer.Option(help="Batch size (paper: 64).")] = 64,
     lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 7e-4).")] = 7e-4,
     heldout: Annotated[float, typer.Option(help="Share of the segments held out of training to measure the reconstruction.")] = 0.1,

@@ -30,7 +30,7 @@ MIN_SEGMENTS = 10
 @dataclass
 class FitAutoencoderConfig:
     epochs: int = 100  # LangSplat's value; cut to fit max_steps
-    max_steps: int = 20000  # cap on the total number of batches, so a CPU run takes about a minute
+    max_steps: int = 20000  # cap on the total number of batches (~10 ms each on a 2-core CPU)
     batch_size: int = 64
     lr: float = 7e-4
     heldout: float = 0.1  # share of the segments held out of training
