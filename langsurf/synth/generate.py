@@ -56,14 +56,15 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
     if out.is_dir() and any(out.iterdir()) and not force:
         raise LangsurfError(f"{out}: folder is not empty; choose another output folder or pass --force to replace it")
     layout = make_layout(config)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    target = out.resolve()  # "." has no name to put beside it
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     umask = os.umask(0)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private; the result should be an ordinary folder
     try:
         result = _write_all(tmp, layout, progress)
-        _replace_dir(tmp, out)
+        _replace_dir(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

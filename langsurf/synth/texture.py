@@ -79,7 +79,7 @@ def spots(noise: ValueNoise, x: np.ndarray, frequency: float, coverage: float) -
     """[N] in [0, 1]: blobs of about 1/frequency covering roughly `coverage` of the surface (SIFT's blobs)."""
     n = noise.noise2(x, frequency) if x.shape[1] == 2 else noise.noise3(x, frequency)
     edge = 1.0 - 0.55 * coverage - 0.25
-    return _smoothstep(edge, edge + 0.05, n)
+    return _smoothstep(edge - 0.06, edge + 0.06, n)
 
 
 def lab_to_linear(L: np.ndarray, lab: np.ndarray) -> np.ndarray:
@@ -112,9 +112,9 @@ def floor_albedo(noise: ValueNoise, xy: np.ndarray, lab: np.ndarray, tile: float
     ij = np.floor(xy / tile)
     local = xy / tile - ij
     edge = np.minimum(local, 1.0 - local).min(axis=1) * tile
-    grout = 1.0 - _smoothstep(0.006, 0.014, edge)
-    L = (lab[0] + 24.0 * (noise.cell(ij) - 0.5) + 8.0 * noise.fbm(xy, 2.0, 4) - 25.0 * grout
-         - 18.0 * spots(noise, xy, 28.0, 0.25) + 14.0 * spots(noise, xy + 3.7, 22.0, 0.2))
+    grout = 1.0 - _smoothstep(0.008, 0.02, edge)
+    L = (lab[0] + 16.0 * (noise.cell(ij) - 0.5) + 8.0 * noise.fbm(xy, 2.0, 4) - 18.0 * grout
+         - 18.0 * spots(noise, xy, 14.0, 0.25) + 14.0 * spots(noise, xy + 3.7, 10.0, 0.2))
     return lab_to_linear(L, lab)
 
 
