@@ -72,3 +72,12 @@ def test_registry_reports_a_missing_backend_module(monkeypatch: pytest.MonkeyPat
     monkeypatch.setitem(sys.modules, "langsurf.models.onnx_sam", None)
     with pytest.raises(LangsurfError, match="onnx backend is not available"):
         registry.make_mask_generator("onnx:/nonexistent")
+
+
+def test_large_images_are_segmented_downscaled_at_full_size() -> None:
+    img, gt = toy_image(0, h=480, w=640)
+    masks = ClassicMaskGenerator(max_size=320).generate(img)
+    for level in LEVELS:
+        assert all(m.shape == (480, 640) for m in masks[level])
+    for k in range(len(OBJECTS)):
+        assert max(iou(m, gt == k) for m in masks["l"]) >= 0.85

@@ -87,3 +87,12 @@ def test_relevancy_separates_colours(enc: PaletteEncoder) -> None:
         r = rel.relevancy(f, enc.encode_text(name), negs)
         assert r[k] > 0.95
         assert np.delete(r, k).max() < 0.3, (name, r)
+
+
+def test_large_images_are_encoded_at_max_size(enc: PaletteEncoder) -> None:
+    img = np.zeros((600, 800, 3), np.uint8)
+    img[:, :400] = (215, 35, 35)
+    img[:, 400:] = (40, 75, 215)
+    f = enc.encode_image(img)
+    assert f.shape == (enc.dim, 300, 400)  # longest side max_size = 400; extract-hcam upsamples
+    assert _top(enc, f[:, 150, 100]) == "red" and _top(enc, f[:, 150, 300]) == "blue"

@@ -10,6 +10,7 @@ fraction of the image) are left out.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage import graph
@@ -28,10 +29,13 @@ class ClassicMaskGenerator:
         merge_l: float = 20.0,
         lightness_weight: float = 0.5,
         min_area: float = 0.0005,
+        max_size: int = 400,
     ) -> None:
         """scale, sigma: Felzenszwalb's parameters at 320x240 (scale grows with the image area);
         merge_m, merge_l: CIELAB distances between adjacent region means below which they merge;
-        lightness_weight: weight of L* in that distance; min_area: smallest mask kept, as a fraction of the image."""
+        lightness_weight: weight of L* in that distance; min_area: smallest mask kept, as a fraction of the image;
+        max_size: larger images are segmented downscaled to this longest side and the labels scaled back up
+        (nearest), which keeps the time per image about constant (~0.3 s)."""
         self.name = "classic"
         self.scale = scale
         self.sigma = sigma
@@ -39,11 +43,12 @@ class ClassicMaskGenerator:
         self.merge_l = merge_l
         self.lightness_weight = lightness_weight
         self.min_area = min_area
+        self.max_size = max_size
 
     def options(self) -> dict[str, float]:
         return {
             "scale": self.scale, "sigma": self.sigma, "merge_m": self.merge_m, "merge_l": self.merge_l,
-            "lightness_weight": self.lightness_weight, "min_area": self.min_area,
+            "lightness_weight": self.lightness_weight, "min_area": self.min_area, "max_size": self.max_size,
         }
 
     def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
@@ -56,6 +61,10 @@ class ClassicMaskGenerator:
         """image [H, W, 3] uint8 -> {"s", "m", "l": [H, W] int labels}, each a partition of the image."""
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected an [H, W, 3] RGB image, got shape {image.shape}")
+        full_h, full_w = image.shape[:2]
+        if self.max_size and max(full_h, full_w) > self.max_size:
+            f = self.max_size / max(full_h, full_w)
+            image = cv2.resize(image, (max(1, round(full_w * f)), max(1, round(full_h * f))), interpolation=cv2.INTER_AREA)
         h, w = image.shape[:2]
         scale = self.scale * np.sqrt(h * w / (320 * 240))
         min_size = max(4, int(self.min_area * h * w))
@@ -64,7 +73,11 @@ class ClassicMaskGenerator:
         lab[..., 0] *= self.lightness_weight
         m = _merge(lab, s, self.merge_m)
         l = _merge(lab, m, self.merge_l)
-        return {"s": s, "m": m, "l": l}
+        if (h, w) == (full_h, full_w):
+            return {"s": s, "m": m, "l": l}
+        rows = np.minimum((np.arange(full_h) + 0.5) * h / full_h, h - 1).astype(int)
+        cols = np.minimum((np.arange(full_w) + 0.5) * w / full_w, w - 1).astype(int)
+        return {level: labels[rows][:, cols] for level, labels in (("s", s), ("m", m), ("l", l))}
 
 
 def _merge(lab: np.ndarray, labels: np.ndarray, threshold: float) -> np.ndarray:
@@ -92,7 +105,8 @@ def _rag(lab: np.ndarray, labels: np.ndarray) -> graph.RAG:
         np.stack([labels[:-1, :].ravel(), labels[1:, :].ravel()], axis=1),
     ])
     pairs = np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1)
-    pairs = np.unique(pairs, axis=0)
+    keys = np.unique(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])  # 1-d unique: 10x faster than axis=0
+    pairs = np.stack([keys // n, keys % n], axis=1)
     rag = graph.RAG()
     for i in range(n):
         rag.add_node(i, labels=[i], **{"pixel count": count[i], "total color": total[i].copy(), "mean color": total[i] / count[i]})

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import re
 
+import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage.color import rgb2lab
@@ -79,16 +80,19 @@ _PLURAL = re.compile(r"(ish|s)$")
 class PaletteEncoder:
     """DenseEncoder over the named colours of VOCABULARY (D = len(VOCABULARY))."""
 
-    def __init__(self, temperature: float = 6.0, lightness_weight: float = 0.5, blur_sigma: float = 1.0) -> None:
+    def __init__(self, temperature: float = 6.0, lightness_weight: float = 0.5, blur_sigma: float = 1.0, max_size: int = 400) -> None:
         """temperature: CIELAB distance scale of the softmax (smaller = sharper);
         lightness_weight: weight of the L* difference (< 1: shading matters less than hue);
-        blur_sigma: pixels of Gaussian blur before assignment (averages texture and noise)."""
+        blur_sigma: pixels of Gaussian blur before assignment (averages texture and noise);
+        max_size: larger images are encoded downscaled to this longest side (features [K, h, w] are then
+        coarser than the image; extract-hcam upsamples them), which keeps the time per image constant."""
         self.name = "palette"
         self.names = tuple(VOCABULARY)
         self.dim = len(self.names)
         self.temperature = temperature
         self.lightness_weight = lightness_weight
         self.blur_sigma = blur_sigma
+        self.max_size = max_size
         protos, owner = [], []
         for k, (name, rgb) in enumerate(VOCABULARY.items()):
             linear = _srgb_to_linear(np.asarray(rgb, np.float64) / 255.0)
@@ -100,7 +104,7 @@ class PaletteEncoder:
         self._base_lab = {name: rgb2lab(np.asarray(rgb, np.float64)[None, None] / 255.0)[0, 0] for name, rgb in VOCABULARY.items()}
 
     def options(self) -> dict[str, float]:
-        return {"temperature": self.temperature, "lightness_weight": self.lightness_weight, "blur_sigma": self.blur_sigma}
+        return {"temperature": self.temperature, "lightness_weight": self.lightness_weight, "blur_sigma": self.blur_sigma, "max_size": self.max_size}
 
     def assign(self, lab: np.ndarray) -> np.ndarray:
         """lab [..., 3] CIELAB -> [..., K] float32 distribution over the vocabulary's names."""
@@ -115,9 +119,14 @@ class PaletteEncoder:
         return p.reshape(np.shape(lab)[:-1] + (self.dim,))
 
     def encode_image(self, image: np.ndarray) -> np.ndarray:
-        """image [H, W, 3] uint8 RGB -> features [K, H, W] float32, the per-pixel name distribution, L2-normalised."""
+        """image [H, W, 3] uint8 RGB -> features [K, h, w] float32, the per-pixel name distribution, L2-normalised
+        (h, w = H, W up to max_size)."""
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected an [H, W, 3] RGB image, got shape {image.shape}")
+        h, w = image.shape[:2]
+        if self.max_size and max(h, w) > self.max_size:
+            f = self.max_size / max(h, w)
+            image = cv2.resize(image, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
         rgb = image.astype(np.float32) / 255.0
         if self.blur_sigma > 0:
             rgb = gaussian_filter(rgb, sigma=(self.blur_sigma, self.blur_sigma, 0))
