@@ -333,3 +333,11 @@ def test_cli_summary_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["images"] == 1 and summary["map_size"] == "80x60" and summary["feature_dim"] == PaletteEncoder().dim
+
+
+def test_preview_on_an_up_to_date_hcam(tmp_path: Path) -> None:
+    toy_scene(tmp_path, views=2)
+    run_extract_hcam(tmp_path, ExtractHcamConfig(max_image_size=80))
+    r = run_extract_hcam(tmp_path, ExtractHcamConfig(max_image_size=80, preview=True))
+    assert r.up_to_date and r.preview_dir == tmp_path / "hcam_preview"
+    assert sorted(p.name for p in r.preview_dir.iterdir()) == ["view_00.png", "view_01.png"]

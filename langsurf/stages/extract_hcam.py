@@ -103,7 +103,8 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
             if old is not None and old.digest == digest:
                 done[i] = old
         if len(done) == len(scene.images) == len(previous.images):
-            return _result(out, previous, 0, len(done), True, start, [], None)
+            preview_dir = _write_missing_previews(data, previous) if config.preview else None
+            return _result(out, previous, 0, len(done), True, start, [], preview_dir)
         for old in done.values():
             old.latents = None  # the image set changes: the autoencoder must be refitted
     for i, digest in enumerate(digests):
@@ -130,7 +131,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
         timings.append(time.perf_counter() - t0)
         hcam_format.write(parts / f"{i:05d}.h5", Hcam(encoder.name, masker.name, encoder.dim, [done[i]], {"scene": ""}, options))
         if preview_dir is not None:
-            write_preview(preview_dir / f"{Path(scene.images[i].name).stem}.png", done[i])
+            write_preview(_preview_path(data, done[i].name), done[i])
         progress("extract-hcam", len(done), len(scene.images), image=scene.images[i].name)
 
     hcam = Hcam(encoder.name, masker.name, encoder.dim, [done[i] for i in range(len(scene.images))],
@@ -138,10 +139,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
     hcam_format.write(out, hcam)
     shutil.rmtree(parts, ignore_errors=True)
     if preview_dir is not None:  # images reused from an earlier run get their preview too
-        for img in hcam.images:
-            target = preview_dir / f"{Path(img.name).stem}.png"
-            if not target.is_file():
-                write_preview(target, img)
+        _write_missing_previews(data, hcam)
     return _result(out, hcam, len(timings), reused, False, start, timings, preview_dir)
 
 
@@ -235,6 +233,18 @@ def write_preview(path: Path, img: HcamImage) -> None:
     grid = np.vstack([np.hstack(top), np.hstack(bottom)])
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+
+
+def _preview_path(data: Path, image_name: str) -> Path:
+    """DATA/hcam_preview/<image name without suffix, folders joined by __>.png"""
+    return data / PREVIEW_DIR / (Path(image_name).with_suffix("").as_posix().replace("/", "__") + ".png")
+
+
+def _write_missing_previews(data: Path, hcam: Hcam) -> Path:
+    for img in hcam.images:
+        if not _preview_path(data, img.name).is_file():
+            write_preview(_preview_path(data, img.name), img)
+    return data / PREVIEW_DIR
 
 
 def _result(path: Path, hcam: Hcam, computed: int, reused: int, up_to_date: bool, start: float,
