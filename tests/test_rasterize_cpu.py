@@ -108,7 +108,8 @@ def test_cpu_dense_overlap_early_termination() -> None:
 
 def test_cpu_gradcheck_float64() -> None:
     params, cam = random_scene(12, seed=5, dtype=torch.float64, sh_degree=2, channels=2, width=20, height=18)
-    # fast_mode: gradcheck compares random projections of the Jacobians (the full ones take minutes)
+    # fast_mode: gradcheck compares random projections of the Jacobians (the full ones take minutes).
+    # nondet_tol: threads pick tiles dynamically, so gradient sums are added in a varying order.
     params["means"][:, 2] = params["means"][:, 2].abs() + 1.5  # keep all of them visible
     params["scales"] = params["scales"] * 4 * torch.tensor([1.0, 1.3, 1.7], dtype=torch.float64)  # no argmin ties
     params["opacities"] = params["opacities"].clamp(0.05, 0.95)  # finite differences stay inside [0, 1]
@@ -119,7 +120,7 @@ def test_cpu_gradcheck_float64() -> None:
         out = rasterize(*xs[:5], camera=cam, channels=xs[5], sh_degree=2, backend="cpu")
         return tuple(getattr(out, k) for k in OUTPUTS)
 
-    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True, nondet_tol=1e-12)
 
 
 def test_cpu_empty_and_culled() -> None:

@@ -1,4 +1,4 @@
-"""The PyTorch reference rasterizer against hand-computable cases, and the input checks of `rasterize`."""
+"""Hand-computable cases for every CPU backend (the PyTorch reference and the compiled kernel), and input checks."""
 
 from __future__ import annotations
 
@@ -8,11 +8,13 @@ import pytest
 import torch
 
 from langsurf.errors import LangsurfError
+from langsurf.splat import _cpu
 from langsurf.splat.rasterize import RenderCamera, rasterize
 from langsurf.splat.sh import C0, C1, rgb_to_sh
 
 F = 100.0  # focal length in px
 W = H = 32
+BACKENDS = ["torch"] + (["cpu"] if _cpu.available() else [])
 
 
 def camera(viewmat: torch.Tensor | None = None, cx: float = 16.0, cy: float = 16.0) -> RenderCamera:
@@ -39,10 +41,11 @@ def analytic_alpha(opacity: float, sigma_world: float, z: float, du: float, dv: 
     return min(0.99, opacity * math.exp(-0.5 * (du * du + dv * dv) / var))
 
 
-def test_single_gaussian_pixel_values_are_analytic() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_single_gaussian_pixel_values_are_analytic(backend: str) -> None:
     g = gaussians([[0.0, 0.0, 2.0]], [[0.05, 0.05, 0.001]], [0.8], [[1.0, 0.5, 0.25]])
     bg = torch.tensor([0.0, 0.2, 1.0], dtype=torch.float64)
-    out = rasterize(**g, camera=camera(), background=bg, backend="torch")
+    out = rasterize(**g, camera=camera(), background=bg, backend=backend)
     for i, j in [(16, 16), (15, 16), (10, 20), (16, 5)]:
         a = analytic_alpha(0.8, 0.05, 2.0, j + 0.5 - 16.0, i + 0.5 - 16.0)
         a = a if a >= 1 / 255 else 0.0
@@ -58,9 +61,10 @@ def test_single_gaussian_pixel_values_are_analytic() -> None:
     assert int(out.radii[0]) == math.ceil(3 * sigma_px)
 
 
-def test_support_ends_where_alpha_drops_below_1_over_255() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_support_ends_where_alpha_drops_below_1_over_255(backend: str) -> None:
     g = gaussians([[0.0, 0.0, 2.0]], [[0.08, 0.08, 0.08]], [0.5], [[1.0, 1.0, 1.0]])
-    out = rasterize(**g, camera=camera(), backend="torch")
+    out = rasterize(**g, camera=camera(), backend=backend)
     i = 16
     for j in range(W):
         a = analytic_alpha(0.5, 0.08, 2.0, j + 0.5 - 16.0, 0.5)
@@ -68,13 +72,14 @@ def test_support_ends_where_alpha_drops_below_1_over_255() -> None:
     assert float(out.alpha[i, 0]) == 0.0 and float(out.alpha[i, 16]) > 0.4
 
 
-def test_tilted_flat_gaussian_normal_and_plane_distance() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tilted_flat_gaussian_normal_and_plane_distance(backend: str) -> None:
     theta = 0.5
     # Rotation about the camera x axis by theta: the flat (z) axis becomes (0, -sin, cos).
     q = [[math.cos(theta / 2), math.sin(theta / 2), 0.0, 0.0]]
     z = 3.0
     g = gaussians([[0.0, 0.0, z]], [[0.2, 0.2, 1e-4]], [0.9], [[1.0, 1.0, 1.0]], quats=q)
-    out = rasterize(**g, camera=camera(), backend="torch")
+    out = rasterize(**g, camera=camera(), backend=backend)
     a = out.alpha[16, 16]
     n = out.normal[16, 16] / a
     # Flipped toward the camera: n · μ < 0.
@@ -83,13 +88,14 @@ def test_tilted_flat_gaussian_normal_and_plane_distance() -> None:
     assert float(out.depth[16, 16] / a) == pytest.approx(z, rel=1e-12)
 
 
-def test_two_gaussians_composite_by_depth_not_by_index() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_two_gaussians_composite_by_depth_not_by_index(backend: str) -> None:
     near, far = [0.0, 0.0, 2.0], [0.0, 0.0, 4.0]
     cn, cf = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]
     a = gaussians([far, near], [[0.05] * 3, [0.05] * 3], [0.7, 0.6], [cf, cn])
     b = gaussians([near, far], [[0.05] * 3, [0.05] * 3], [0.6, 0.7], [cn, cf])
-    out_a = rasterize(**a, camera=camera(), backend="torch")
-    out_b = rasterize(**b, camera=camera(), backend="torch")
+    out_a = rasterize(**a, camera=camera(), backend=backend)
+    out_b = rasterize(**b, camera=camera(), backend=backend)
     torch.testing.assert_close(out_a.color, out_b.color)
     an = analytic_alpha(0.6, 0.05, 2.0, 0.5, 0.5)
     af = analytic_alpha(0.7, 0.05, 4.0, 0.5, 0.5)
@@ -98,7 +104,8 @@ def test_two_gaussians_composite_by_depth_not_by_index() -> None:
     assert float(out_a.alpha[16, 16]) == pytest.approx(1 - (1 - an) * (1 - af), abs=1e-12)
 
 
-def test_compositing_stops_before_transmittance_falls_below_1e_4() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_compositing_stops_before_transmittance_falls_below_1e_4(backend: str) -> None:
     # T after each: 0.01, 0.01 * 0.02 = 2e-4 (kept), 2e-4 * 0.1 = 2e-5 < 1e-4 (dropped, and all behind it).
     g = gaussians(
         [[0.0, 0.0, 1.0], [0.0, 0.0, 2.0], [0.0, 0.0, 3.0], [0.0, 0.0, 4.0]],
@@ -106,7 +113,7 @@ def test_compositing_stops_before_transmittance_falls_below_1e_4() -> None:
         [1.0, 0.98, 0.9, 0.9],
         [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]],
     )
-    out = rasterize(**g, camera=camera(), background=torch.ones(3, dtype=torch.float64), backend="torch")
+    out = rasterize(**g, camera=camera(), background=torch.ones(3, dtype=torch.float64), backend=backend)
     a0 = 0.99
     a1 = 0.98 * math.exp(-0.5 * 0.5 / ((F * 1.0 / 2.0) ** 2 + 0.3))
     T = (1 - a0) * (1 - a1)
@@ -115,13 +122,14 @@ def test_compositing_stops_before_transmittance_falls_below_1e_4() -> None:
     assert float(out.alpha[16, 16]) == pytest.approx(1 - T, abs=1e-12)
 
 
-def test_culled_gaussians_render_background() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_culled_gaussians_render_background(backend: str) -> None:
     bg = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
     behind = gaussians([[0.0, 0.0, -2.0]], [[0.5] * 3], [1.0], [[1.0, 1.0, 1.0]])
     off = gaussians([[5.0, 0.0, 1.0]], [[0.01] * 3], [1.0], [[1.0, 1.0, 1.0]])
     for g in (behind, off):
         g["means"].requires_grad_(True)
-        out = rasterize(**g, camera=camera(), background=bg, backend="torch")
+        out = rasterize(**g, camera=camera(), background=bg, backend=backend)
         assert int(out.radii[0]) == 0
         torch.testing.assert_close(out.color, bg.expand(H, W, 3))
         assert float(out.alpha.detach().abs().max()) == 0.0
@@ -129,7 +137,7 @@ def test_culled_gaussians_render_background() -> None:
         assert torch.isfinite(g["means"].grad).all() and float(g["means"].grad.abs().max()) == 0.0
 
 
-@pytest.mark.parametrize("backend", ["torch", "auto"])
+@pytest.mark.parametrize("backend", BACKENDS + ["auto"])
 def test_empty_set_renders_background(backend: str) -> None:
     z3 = torch.zeros(0, 3, dtype=torch.float64)
     g = dict(means=z3, quats=torch.zeros(0, 4).double(), scales=z3, opacities=torch.zeros(0).double(), colors=z3)
@@ -141,7 +149,8 @@ def test_empty_set_renders_background(backend: str) -> None:
     assert float(out.alpha.abs().max()) == 0.0
 
 
-def test_sh_colour_is_evaluated_toward_the_gaussian_from_the_camera_centre() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sh_colour_is_evaluated_toward_the_gaussian_from_the_camera_centre(backend: str) -> None:
     # Camera at world (0, 0, -2) looking along +z; Gaussian at the origin: direction (0, 0, 1).
     view = torch.eye(4, dtype=torch.float64)
     view[2, 3] = 2.0
@@ -150,32 +159,34 @@ def test_sh_colour_is_evaluated_toward_the_gaussian_from_the_camera_centre() -> 
     sh[0, 2] = torch.tensor([0.2, -0.1, -2.0], dtype=torch.float64)  # the z-linear term (+C1 z)
     g = gaussians([[0.0, 0.0, 0.0]], [[0.5] * 3], [1.0], [[0.0] * 3])
     g["colors"] = sh
-    out = rasterize(**g, camera=camera(view), sh_degree=1, backend="torch")
+    out = rasterize(**g, camera=camera(view), sh_degree=1, backend=backend)
     a = float(out.alpha[16, 16])
     expected = torch.clamp_min(torch.tensor([0.3, 0.4, 0.5]).double() + C1 * sh[0, 2], 0.0) * a
     torch.testing.assert_close(out.color[16, 16], expected)
-    out0 = rasterize(**g, camera=camera(view), sh_degree=0, backend="torch")  # higher coefficients ignored
+    out0 = rasterize(**g, camera=camera(view), sh_degree=0, backend=backend)  # higher coefficients ignored
     torch.testing.assert_close(out0.color[16, 16], torch.tensor([0.3, 0.4, 0.5]).double() * a)
     assert C0 * float(sh[0, 0, 0]) + 0.5 == pytest.approx(0.3)
 
 
-def test_channels_blend_like_colour() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_channels_blend_like_colour(backend: str) -> None:
     g = gaussians([[0.0, 0.0, 2.0], [0.1, 0.0, 3.0]], [[0.1] * 3] * 2, [0.6, 0.9], [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     ch = torch.tensor([[1.0, 0.0, 7.0, 1.0], [0.0, 0.0, 1.0, 3.0]], dtype=torch.float64)
-    out = rasterize(**g, camera=camera(), channels=ch, backend="torch")
+    out = rasterize(**g, camera=camera(), channels=ch, backend=backend)
     torch.testing.assert_close(out.channels[..., 0], out.color[..., 0])
     torch.testing.assert_close(out.channels[..., 1], out.color[..., 1])
     torch.testing.assert_close(out.channels[..., 2], 6 * out.color[..., 0] + out.alpha)
 
 
-def test_means2d_grad_is_the_screen_space_gradient() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_means2d_grad_is_the_screen_space_gradient(backend: str) -> None:
     # u = fx x / z + cx, and cx enters nothing else: dL/du summed over Gaussians equals dL/dcx.
     g = gaussians([[0.0, 0.0, 2.0], [0.2, -0.1, 3.0]], [[0.05, 0.1, 0.02]] * 2, [0.8, 0.7], [[1.0, 0.2, 0.1], [0.1, 0.9, 0.3]])
     g["means"].requires_grad_(True)
     target = torch.linspace(0, 1, H * W * 3, dtype=torch.float64).reshape(H, W, 3)
 
     def loss(cx: float) -> torch.Tensor:
-        out = rasterize(**g, camera=camera(cx=cx), backend="torch")
+        out = rasterize(**g, camera=camera(cx=cx), backend=backend)
         return ((out.color - target) ** 2).sum(), out
 
     value, out = loss(13.3)

@@ -35,7 +35,7 @@ namespace {
 
 constexpr int TILE = 16;
 constexpr int TILE_PX = TILE * TILE;
-constexpr int GEOM = 8;  // per-Gaussian record: mx, my, conic A, B, C, opacity, k = 2 ln(255 opacity), ey^2
+constexpr int GEOM = 8;  // per-Gaussian record: mx, my, conic A, B, C, opacity, ey (with margin), ey^2
 constexpr int GRAD_GEOM = 6;  // per-Gaussian screen-space gradient: mx, my, A, B, C, opacity
 constexpr double ALPHA_MIN = 1.0 / 255.0;
 constexpr double ALPHA_MAX = 0.99;
@@ -98,6 +98,21 @@ inline bool any_lane(V m) {
   return any != 0;
 }
 
+template <typename S>
+inline bool all_zero(const S* v, int n) {
+  S m = 0;
+  for (int q = 0; q < n; ++q) m = std::max(m, std::abs(v[q]));
+  return m == S(0);
+}
+
+// Rows [r0, r1) of a tile whose pixel centres (r + 0.5) lie within ey of the Gaussian's centre row cy.
+template <typename S>
+inline void row_range(S cy, S ey, int th, int& r0, int& r1) {
+  const S lo = std::ceil(cy - ey - S(0.5)), hi = std::floor(cy + ey - S(0.5)) + 1;
+  r0 = lo > 0 ? (lo < S(th) ? static_cast<int>(lo) : th) : 0;
+  r1 = hi > 0 ? (hi < S(th) ? static_cast<int>(hi) : th) : 0;
+}
+
 // Does the row segment [first, last] of pixel centres meet the ellipse's chord on this row, which has this centre
 // and squared half-width? Conservative (a small margin), so only rows without any alpha >= 1/255 are skipped.
 template <typename S>
@@ -107,13 +122,26 @@ inline bool row_hits_ellipse(S centre, S half2, S first, S last) {
   return !((left > 0 && left * left > h2) || (right > 0 && right * right > h2) || half2 < S(-1e-4));
 }
 
+// Lane sums of 16 vectors at once: out[i] = sum of the lanes of v[i]. Four rounds of pairwise shuffles and
+// adds (45 vector operations instead of 16 x 15 scalar adds); __builtin_shuffle is generic GCC.
 template <typename S>
-inline S lane_sum(VF<S> v) {
-  S t[TILE];
-  std::memcpy(t, &v, sizeof(t));
-  for (int w = TILE / 2; w > 0; w /= 2)
-    for (int l = 0; l < w; ++l) t[l] += t[l + w];
-  return t[0];
+inline VF<S> transpose_sum(const VF<S>* v) {
+  using V = VF<S>;
+  using Mk = VM<S>;
+  static_assert(TILE == 16, "the shuffle masks assume 16 lanes");
+  const Mk lo1 = {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23};
+  const Mk hi1 = lo1 + 8;
+  const Mk lo2 = {0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27};
+  const Mk hi2 = lo2 + 4;
+  const Mk lo3 = {0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25, 28, 29};
+  const Mk hi3 = lo3 + 2;
+  const Mk lo4 = {0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30};
+  const Mk hi4 = lo4 + 1;
+  V a[8], b[4], c[2];
+  for (int i = 0; i < 8; ++i) a[i] = __builtin_shuffle(v[2 * i], v[2 * i + 1], lo1) + __builtin_shuffle(v[2 * i], v[2 * i + 1], hi1);
+  for (int i = 0; i < 4; ++i) b[i] = __builtin_shuffle(a[2 * i], a[2 * i + 1], lo2) + __builtin_shuffle(a[2 * i], a[2 * i + 1], hi2);
+  for (int i = 0; i < 2; ++i) c[i] = __builtin_shuffle(b[2 * i], b[2 * i + 1], lo3) + __builtin_shuffle(b[2 * i], b[2 * i + 1], hi3);
+  return __builtin_shuffle(c[0], c[1], lo4) + __builtin_shuffle(c[0], c[1], hi4);
 }
 
 bool profiling() {
@@ -421,7 +449,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
     S* g = geom + GEOM * i;
     const S k = S(2) * std::log(std::max(op * S(255), S(1)));
     g[0] = o.mean2d[0], g[1] = o.mean2d[1], g[2] = o.conic[0], g[3] = o.conic[1], g[4] = o.conic[2];
-    g[5] = op, g[6] = k, g[7] = k * o.c;
+    g[5] = op, g[6] = std::sqrt(k * o.c) * S(1.001) + S(0.01), g[7] = k * o.c;
     // Tile rectangle of the alpha >= 1/255 ellipse's box, with a small margin for rounding.
     const S ex = std::sqrt(k * o.a) * S(1.001) + S(0.01), ey = std::sqrt(k * o.c) * S(1.001) + S(0.01);
     int32_t* rc = ws.rect.data() + 4 * i;
@@ -546,11 +574,12 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
         const Mk kk = Mk{} + (k - begin + 1);
         const V dx = px - mx;
         const V dx2 = dx * dx;
-        for (int r = 0; r < th; ++r) {
+        int r0, r1;
+        row_range(my - S(y0), g[6], th, r0, r1);
+        for (int r = r0; r < r1; ++r) {
           if (!row_alive[r]) continue;
           const S dy = S(y0 + r) + S(0.5) - my;
           const S dy2 = dy * dy;
-          if (dy2 > ey2 * S(1.0001) + S(1e-3)) continue;
           // x-span of the ellipse A dx^2 + 2 B dx dy + C dy^2 <= k on this row
           if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, px[0], px[tw - 1])) continue;
           const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
@@ -726,7 +755,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   const int F = P.F, C = P.C, W = cam.W, H = cam.H;
   const int ntiles = cam.tiles_x * cam.tiles_y;
   const int nthreads = at::get_num_threads();
-  const int G = GRAD_GEOM + F;
+  const int G = (GRAD_GEOM + F + TILE - 1) / TILE * TILE;  // per-Gaussian gradient row, padded to whole vectors
   const S* geom = geom_t.data_ptr<S>();
   const S* feats = feats_t.data_ptr<S>();
   const int32_t* offsets = offsets_t.data_ptr<int32_t>();
@@ -751,8 +780,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     S* gbuf = gbuf_all + static_cast<size_t>(t) * N * G;
     std::fill(gbuf, gbuf + static_cast<size_t>(N) * G, S(0));
     std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
-    std::vector<V> dfeat(F);
-    V T[TILE], Racc[TILE], dgeo[GRAD_GEOM];
+    std::vector<V> dacc(G);  // per-lane sums for one Gaussian: screen-space record (GRAD_GEOM), then features
+    V* dgeo = dacc.data();
+    V* dfeat = dacc.data() + GRAD_GEOM;
+    V T[TILE], Racc[TILE];
     Mk last[TILE];
     int row_last[TILE];
     V px;
@@ -801,11 +832,12 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         const V dx2 = dx * dx;
         const Mk kv = Mk{} + kk;
         bool touched = false;
-        for (int r = 0; r < th; ++r) {
+        int r0, r1;
+        row_range(my - S(y0), g[6], th, r0, r1);
+        for (int r = r0; r < r1; ++r) {
           if (kk >= row_last[r]) continue;
           const S dy = S(y0 + r) + S(0.5) - my;
           const S dy2 = dy * dy;
-          if (dy2 > ey2 * S(1.0001) + S(1e-3)) continue;
           if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, px[0], px[tw - 1])) continue;
           const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
           const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
@@ -815,17 +847,16 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
           if (!any_lane(ok)) continue;
           if (!touched) {
             touched = true;
-            std::fill(dfeat.begin(), dfeat.end(), V{} + S(0));
-            for (int q = 0; q < GRAD_GEOM; ++q) dgeo[q] = V{} + S(0);
+            std::fill(dacc.begin(), dacc.end(), V{} + S(0));
           }
           const V* gpr = gpix.data() + r;
           V gf = V{} + S(0);
           for (int ch = 0; ch < F; ++ch) gf += gpr[ch * TILE] * f[ch];
-          const V om = S(1) - a;
-          const V Tb = ok ? T[r] / om : T[r];  // transmittance in front of this Gaussian
+          const V inv_om = S(1) / (S(1) - a);
+          const V Tb = ok ? T[r] * inv_om : T[r];  // transmittance in front of this Gaussian
           const V aa = ok ? a : S(0);
           const V wgt = aa * Tb;
-          const V dal = ok ? Tb * gf - Racc[r] / om : S(0);
+          const V dal = ok ? Tb * gf - Racc[r] * inv_om : S(0);
           Racc[r] += wgt * gf;
           T[r] = Tb;
           const Mk unclamped = ae <= S(ALPHA_MAX);
@@ -840,8 +871,12 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         }
         if (!touched) continue;
         S* out = gbuf + static_cast<size_t>(id) * G;
-        for (int q = 0; q < GRAD_GEOM; ++q) out[q] += lane_sum<S>(dgeo[q]);
-        for (int ch = 0; ch < F; ++ch) out[GRAD_GEOM + ch] += lane_sum<S>(dfeat[ch]);
+        for (int q = 0; q < G; q += TILE) {
+          V sum;
+          std::memcpy(&sum, out + q, sizeof(V));
+          sum += transpose_sum<S>(dacc.data() + q);
+          std::memcpy(out + q, &sum, sizeof(V));
+        }
       }
     }
   }
@@ -865,11 +900,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
       std::fill(sum.begin(), sum.end(), S(0));
       for (int t = 0; t < nthreads; ++t) {
         const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
+#pragma GCC ivdep
         for (int q = 0; q < G; ++q) sum[q] += src[q];
       }
-      bool any = false;
-      for (int q = 0; q < G; ++q) any |= sum[q] != S(0);
-      if (!any) continue;
+      if (all_zero(sum.data(), G)) continue;
       dmeans2d[2 * i] = sum[0];
       dmeans2d[2 * i + 1] = sum[1];
       project_one_backward(P, cam, i, sum.data(), sum.data() + GRAD_GEOM, dmeans, dquats, dscales, dopac, dcolors, dchan);
