@@ -46,10 +46,11 @@ def test_synonyms_and_spelling_agree(enc: PaletteEncoder) -> None:
 def test_negatives_are_the_uniform_distribution(enc: PaletteEncoder) -> None:
     negs = rel.negative_embeddings(enc)
     np.testing.assert_allclose(negs, np.full((4, enc.dim), 1 / np.sqrt(enc.dim)), rtol=1e-6)
+    np.testing.assert_allclose(enc.encode_text("the object"), negs[0])
 
 
 def test_unknown_text_is_refused_with_the_known_words(enc: PaletteEncoder) -> None:
-    for text in ("teapot", "the dark one", ""):
+    for text in ("teapot", "the dark one", "", "the", "teapot object"):
         with pytest.raises(LangsurfError, match="knows only colour words.*red, green, blue"):
             enc.encode_text(text)
 

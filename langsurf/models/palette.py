@@ -73,6 +73,7 @@ MODIFIERS: dict[str, str] = {
 }
 # Words with no colour that stand for "anything": they embed as the uniform distribution.
 COLOURLESS = ("object", "objects", "thing", "things", "stuff", "texture", "textures")
+ARTICLES = ("a", "an", "the", "some", "any")
 
 _PLURAL = re.compile(r"(ish|s)$")
 
@@ -150,7 +151,8 @@ class PaletteEncoder:
             dists.append(self.assign(_modify(self._base_lab[name], modifier or own_modifier)))
             modifier = None
         if not dists:
-            if words and all(w in COLOURLESS for w in words):
+            content = [w for w in words if w not in ARTICLES]
+            if content and all(w in COLOURLESS for w in content):
                 return np.full(self.dim, 1.0 / np.sqrt(self.dim), dtype=np.float32)
             raise LangsurfError(
                 f"the built-in palette encoder knows only colour words and cannot embed {text!r}; "
