@@ -25,7 +25,7 @@ def train(
     seed: Annotated[int, typer.Option("--seed", help="Random seed (initialisation, view order, splits).")] = _D.seed,
     sh_degree: Annotated[int, typer.Option("--sh-degree", help="Final spherical-harmonics degree (0-3), raised one step every --sh-every iterations.")] = _D.sh_degree,
     sh_every: Annotated[Optional[int], typer.Option("--sh-every", help="Iterations per SH degree step. Default: iterations/7 (3DGS: 1000).")] = None,
-    max_gaussians: Annotated[int, typer.Option("--max-gaussians", help="Cap on the number of Gaussians (densification stops growing there).")] = _D.max_gaussians,
+    max_gaussians: Annotated[Optional[int], typer.Option("--max-gaussians", help="Cap on the number of Gaussians (densification stops growing there). Default: one per pixel of a training image (CPU); 3DGS has no cap.")] = None,
     densify_from: Annotated[Optional[int], typer.Option("--densify-from", help="First densification iteration. Default: iterations/14 (3DGS: 500).")] = None,
     densify_until: Annotated[Optional[int], typer.Option("--densify-until", help="Last densification iteration. Default: iterations/2 (3DGS: 15000 of 30000).")] = None,
     densify_every: Annotated[Optional[int], typer.Option("--densify-every", help="Densify every N iterations. Default: iterations/70, >= 20 (3DGS: 100).")] = None,

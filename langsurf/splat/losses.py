@@ -26,11 +26,18 @@ def l1(pred: Tensor, target: Tensor) -> Tensor:
     return (pred - target).abs().mean()
 
 
-def _gaussian_window(size: int, sigma: float, channels: int, like: Tensor) -> Tensor:
+def _gaussian_kernel(size: int, sigma: float, like: Tensor) -> Tensor:
+    """[size] normalised 1-D Gaussian."""
     x = torch.arange(size, dtype=like.dtype, device=like.device) - size // 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
+    return g / g.sum()
+
+
+def _blur(x: Tensor, g: Tensor) -> Tensor:
+    """Separable Gaussian blur with zero padding of [1, C, H, W] (the 2-D window is g gᵀ, as 3DGS's)."""
+    c, pad = x.shape[1], len(g) // 2
+    x = F.conv2d(x, g.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(pad, 0), groups=c)
+    return F.conv2d(x, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, pad), groups=c)
 
 
 def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
@@ -38,13 +45,10 @@ def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> 
     c = pred.shape[-1]
     x = pred.permute(2, 0, 1)[None]
     y = target.permute(2, 0, 1)[None]
-    w = _gaussian_window(window, sigma, c, x)
-    pad = window // 2
-    mu_x = F.conv2d(x, w, padding=pad, groups=c)
-    mu_y = F.conv2d(y, w, padding=pad, groups=c)
-    sxx = F.conv2d(x * x, w, padding=pad, groups=c) - mu_x**2
-    syy = F.conv2d(y * y, w, padding=pad, groups=c) - mu_y**2
-    sxy = F.conv2d(x * y, w, padding=pad, groups=c) - mu_x * mu_y
+    # One blur call for the five moments.
+    moments = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), _gaussian_kernel(window, sigma, x))
+    mu_x, mu_y, exx, eyy, exy = moments.split(c, dim=1)
+    sxx, syy, sxy = exx - mu_x**2, eyy - mu_y**2, exy - mu_x * mu_y
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
     return s.mean()

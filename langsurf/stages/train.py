@@ -65,7 +65,7 @@ class TrainConfig:
     seed: int = 0
     sh_degree: int = 3
     sh_every: int | None = None  # raise the SH degree every this many iterations; auto: iterations / 7
-    max_gaussians: int = 300_000
+    max_gaussians: int | None = None  # auto: one per pixel of a (downscaled) training image
     densify_from: int | None = None  # auto: iterations / 14 (3DGS at 7k: 500)
     densify_until: int | None = None  # auto: iterations / 2 (3DGS: 15k of 30k)
     densify_every: int | None = None  # auto: iterations / 70, at least 20 (3DGS at 7k: 100)
@@ -89,11 +89,11 @@ class TrainConfig:
 
     def resolve(self, n_train: int, width: int, height: int) -> "TrainConfig":
         """A copy with every automatic field filled in from the scene (training views, image size)."""
-        del width, height  # the schedule depends on the number of views; the size only on `downscale`
         it = self.iterations or int(min(7000, max(1500, 120 * n_train)))
         return dataclasses.replace(
             self,
             iterations=it,
+            max_gaussians=self.max_gaussians or width * height,
             sh_every=self.sh_every or max(1, it // 7),
             densify_from=self.densify_from if self.densify_from is not None else it // 14,
             densify_until=self.densify_until if self.densify_until is not None else it // 2,
@@ -249,7 +249,7 @@ def make_optimizer(g: Gaussians, config: TrainConfig, extent: float) -> torch.op
         "opacity_logits": config.lr_opacity, "sh_dc": config.lr_sh, "sh_rest": config.lr_sh / 20,
     }
     groups = [{"params": [p], "lr": lrs[name], "name": name} for name, p in g.params.items() if name in lrs]
-    return torch.optim.Adam(groups, eps=1e-15)
+    return torch.optim.Adam(groups, eps=1e-15, fused=True)  # fused: ~4x faster than the per-tensor loop on CPU
 
 
 def _key(digests: dict[str, Any], options: dict[str, Any]) -> str:
