@@ -30,6 +30,12 @@ from langsurf.formats import scene as scene_format  # noqa: E402
 from langsurf.importers import strecha  # noqa: E402
 
 DATASETS = ROOT.parent / "shared" / "datasets"
+# Acceptance limits of issue 2: all images registered, plus these upper bounds.
+LIMITS = {
+    "fox": {"median_centre_error_pct": 0.2, "max_centre_error_pct": 1.0, "mean_reprojection_error": 1.5, "seconds": 180},
+    "fountain-P11": {"median_centre_error_cm": 2.0, "max_centre_error_cm": 5.0},
+    "sacre_coeur": {},
+}
 IMAGE_FOLDERS = {"fox": "images", "fountain-P11": "images", "sacre_coeur": "mapping", "Herz-Jesus-P8": "images"}
 
 
@@ -96,6 +102,8 @@ def run(name: str, extra: list[str]) -> dict[str, object]:
             row.update(median_centre_error_pct=100 * float(np.median(err)) / diag, max_centre_error_pct=100 * float(err.max()) / diag)
         else:
             row.update(median_centre_error_cm=100 * float(np.median(err)), max_centre_error_cm=100 * float(err.max()))
+    limits = LIMITS.get(name, {})
+    row["pass"] = row["registered"] == row["images"] and all(row[k] <= v for k, v in limits.items())
     return row
 
 
