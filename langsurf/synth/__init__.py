@@ -24,8 +24,8 @@ Layout of OUT (N views named view_000 ... in pose order):
                                      labelled), the config
     gt/depth/view_000.npy            float32 [H, W]: camera z (metres) of the surface hit by the pixel centre's
                                      ray; 0 where nothing is hit
-    gt/normal/view_000.npy           float32 [H, W, 3]: unit camera-space surface normal, facing the camera;
-                                     0 where nothing is hit
+    gt/normal/view_000.npy           float32 [H, W, 3]: unit camera-space surface normal (analytic on spheres
+                                     and cylinders), facing the camera; 0 where nothing is hit
     gt/instance/view_000.npy         int16 [H, W]: instance id (index into scene.json instances), -1 = no object
     gt/category/view_000.npy         int16 [H, W]: category id (index into scene.json categories), -1 = none
     gt/labels/view_000.json          every `label_every`-th view (0, 4, 8, ...), LERF-OVS style:
@@ -34,8 +34,9 @@ Layout of OUT (N views named view_000 ... in pose order):
                                      segmentation [[x, y], ...] (largest outer contour), rle (exact mask,
                                      COCO uncompressed, column-major: labels.rle_decode)}]}
                                      one entry per visible instance (two red boxes: two "red" entries)
-    gt/points.ply                    binary PLY of uniform surface samples: x y z nx ny nz red green blue
-                                     label instance (int; label = category id, both -1 on the room)
+    gt/points.ply                    binary PLY of uniform surface samples (6000/m^2 on objects, 150/m^2 on
+                                     the room): x y z nx ny nz red green blue label instance (int; label =
+                                     category id, both -1 on the room); colour = the view-independent shading
 """
 
 from langsurf.synth.generate import SynthResult, generate
