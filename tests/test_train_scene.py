@@ -12,7 +12,9 @@ import cv2
 import numpy as np
 import torch
 
+from langsurf.formats import gaussians as ply_format
 from langsurf.formats import scene as scene_format
+from langsurf.splat.gaussians import rgb_to_sh
 from langsurf.splat.rasterize import RenderCamera, rasterize
 
 
@@ -25,7 +27,8 @@ def _look_at(center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_tiny_scene(root: Path, views: int = 6, width: int = 64, height: int = 48, gaussians: int = 150, seed: int = 0) -> Path:
-    """Write root/images/*.png and root/scene.h5 (sparse points: a noisy third of the true means); returns root."""
+    """Write root/images/*.png, root/scene.h5 (sparse points: a noisy third of the true means) and the true
+    Gaussians as root/truth.ply (SH degree 0); returns root."""
     rng = np.random.default_rng(seed)
     (root / "images").mkdir(parents=True, exist_ok=True)
     f32 = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
@@ -49,6 +52,11 @@ def make_tiny_scene(root: Path, views: int = 6, width: int = 64, height: int = 4
     rgb = (colours.numpy()[::3] * 255).astype(np.uint8)
     scene = scene_format.Scene([camera], images, points, rgb, np.zeros(len(points), np.float32), center=center, scale=scale)
     scene_format.write(root / "scene.h5", scene)
+    truth = ply_format.GaussianData(
+        means=means.numpy(), sh_dc=rgb_to_sh(colours).numpy(), sh_rest=np.zeros((gaussians, 0, 3), np.float32),
+        opacity_logits=np.full(gaussians, np.log(0.9 / 0.1), np.float32), log_scales=np.log(scales.numpy()), quats=quats.numpy(),
+    )
+    ply_format.write(root / "truth.ply", truth)
     return root
 
 
