@@ -24,7 +24,7 @@ class ValueNoise:
 
     def cell(self, ij: np.ndarray) -> np.ndarray:
         """Integer 2D cells ij [N, 2] -> [N] one random value in [0, 1) per cell (a tile, a brick)."""
-        i = ij.astype(np.int64) % _T2
+        i = ij.astype(np.int32) & (_T2 - 1)
         return self._table2[i[:, 0] * _T2 + i[:, 1]]
 
     def noise2(self, uv: np.ndarray, frequency: float) -> np.ndarray:
@@ -33,8 +33,8 @@ class ValueNoise:
         c = np.floor(q)
         f = (q - c).astype(np.float32)
         f = f * f * (3.0 - 2.0 * f)
-        i0 = c.astype(np.int64) % _T2
-        i1 = (i0 + 1) % _T2
+        i0 = c.astype(np.int32) & (_T2 - 1)  # the periods are powers of two: & wraps negatives too
+        i1 = (i0 + 1) & (_T2 - 1)
         t = self._table2
         r0, r1 = i0[:, 0] * _T2, i1[:, 0] * _T2
         a = t[r0 + i0[:, 1]] + f[:, 1] * (t[r0 + i1[:, 1]] - t[r0 + i0[:, 1]])
@@ -47,8 +47,8 @@ class ValueNoise:
         c = np.floor(q)
         f = (q - c).astype(np.float32)
         f = f * f * (3.0 - 2.0 * f)
-        i0 = c.astype(np.int64) % _T3
-        i1 = (i0 + 1) % _T3
+        i0 = c.astype(np.int32) & (_T3 - 1)
+        i1 = (i0 + 1) & (_T3 - 1)
         t = self._table3
         out = np.zeros(len(p), np.float32)
         for ix, wx in ((i0[:, 0], 1.0 - f[:, 0]), (i1[:, 0], f[:, 0])):
