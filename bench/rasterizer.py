@@ -18,13 +18,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 
-import torch
+# Before torch loads OpenMP: idle OpenMP threads must sleep, not spin. On this shared 2-core machine spinning
+# threads took the core the rasterizer's second thread needed (2 threads ran ~4x slower than 1).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from langsurf.splat.rasterize import RenderCamera, rasterize
+import torch  # noqa: E402
+
+from langsurf.splat.rasterize import RenderCamera, rasterize  # noqa: E402
 
 
 def make_scene(n: int, seed: int = 0) -> dict[str, torch.Tensor]:

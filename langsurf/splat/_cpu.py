@@ -22,7 +22,7 @@ from langsurf.errors import LangsurfError
 from langsurf.splat.rasterize import RenderCamera, RenderOutput
 
 _SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
-_BASE_FLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-Wno-psabi", "-DNDEBUG"]
+_BASE_FLAGS = ["-O3", "-pthread", "-fno-math-errno", "-Wno-psabi", "-DNDEBUG"]
 _module: ModuleType | None = None
 _error: str | None = None
 
@@ -71,7 +71,7 @@ def _build() -> ModuleType:
         name=name,
         sources=[str(_SOURCE)],
         extra_cflags=_BASE_FLAGS + arch,
-        extra_ldflags=["-fopenmp"],
+        extra_ldflags=["-pthread"],
         build_directory=str(build_dir),
         verbose=False,
     )

@@ -2,7 +2,8 @@
 
 Backends (chosen by `backend=`):
 - "torch": `_torch_impl.py`, the readable pure-PyTorch reference; exact, slow, autograd for gradients.
-- "cpu": `_cpu.py` + `csrc/rasterize.cpp`, a C++/OpenMP kernel with a hand-written backward, JIT-built on first use.
+- "cpu": `_cpu.py` + `csrc/rasterize.cpp`, a multi-threaded C++ kernel with a hand-written backward, JIT-built
+  on first use.
 - "gsplat": `_gsplat.py`, gsplat's CUDA rasterizer (only when CUDA is available).
 - "auto": gsplat for CUDA tensors, else cpu, else torch (if no C++ compiler is found).
 

@@ -5,10 +5,11 @@
 //   1. project      per Gaussian (parallel): EWA projection, SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
 //                   filled in depth order (parallel over bands of tile rows)
-//   3. rasterize    per 16x16 tile (parallel, dynamic): a tile row (16 pixels) is one branch-free inner loop
-//                   that gcc vectorises; rows outside a Gaussian's alpha >= 1/255 ellipse are skipped
+//   3. rasterize    per 16x16 tile (parallel, dynamic): a tile row (16 pixels) is one GCC vector, processed
+//                   branch-free; rows outside a Gaussian's alpha >= 1/255 ellipse are skipped
 //   backward: the same tiles back to front, per-thread gradient buffers (no atomics), then per Gaussian the
 //   backward of the projection, SH and geometry down to means, quats, scales, opacities, colours, channels.
+// Parallel phases run on a small sleeping thread pool (ThreadPool), not OpenMP.
 // Memory is O(pixels + Gaussians + Gaussian-tile pairs x 4 bytes).
 // Templated on float and double; the double path exists for gradcheck and exact comparisons in tests.
 // Set LANGSURF_RASTER_PROFILE=1 to print per-phase times to stderr.
@@ -16,7 +17,12 @@
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
-#include <omp.h>
+#include <pthread.h>
+
+#include <atomic>
+#include <condition_variable>
+#include <functional>
+#include <thread>
 
 #include <algorithm>
 #include <chrono>
@@ -169,6 +175,73 @@ struct Timer {
     std::fprintf(stderr, "\n");
   }
 };
+
+// A small thread pool whose idle workers sleep on a condition variable. OpenMP's spinning barriers were
+// measured to waste the other core on this shared 2-core machine (2 threads ran 4x slower than 1 under load).
+class ThreadPool {
+ public:
+  // Runs fn(t) for t in [0, nt) on nt threads (the caller is t = 0); returns when all have finished.
+  void run(int nt, const std::function<void(int)>& fn) {
+    if (nt <= 1) {
+      fn(0);
+      return;
+    }
+    std::unique_lock<std::mutex> lk(m_);
+    while (static_cast<int>(threads_.size()) < nt - 1) {
+      const int id = static_cast<int>(threads_.size()) + 1;
+      threads_.emplace_back([this, id] { worker(id); });
+    }
+    job_ = &fn;
+    active_ = nt;
+    pending_ = nt - 1;
+    ++generation_;
+    lk.unlock();
+    start_.notify_all();
+    fn(0);
+    lk.lock();
+    done_.wait(lk, [this] { return pending_ == 0; });
+  }
+
+ private:
+  void worker(int id) {
+    uint64_t seen = 0;
+    std::unique_lock<std::mutex> lk(m_);
+    for (;;) {
+      start_.wait(lk, [&] { return generation_ != seen && id < active_; });
+      seen = generation_;
+      const std::function<void(int)>* job = job_;
+      lk.unlock();
+      (*job)(id);
+      lk.lock();
+      if (--pending_ == 0) done_.notify_one();
+    }
+  }
+  std::vector<std::thread> threads_;
+  std::mutex m_;
+  std::condition_variable start_, done_;
+  const std::function<void(int)>* job_ = nullptr;
+  uint64_t generation_ = 0;
+  int active_ = 0, pending_ = 0;
+};
+
+ThreadPool* pool_ptr = nullptr;
+
+// Leaked on purpose (workers never exit); a forked child gets a fresh pool, its parent's workers do not exist there.
+ThreadPool& pool() {
+  static bool once = [] {
+    pthread_atfork(nullptr, nullptr, [] { pool_ptr = new ThreadPool(); });
+    return true;
+  }();
+  (void)once;
+  if (pool_ptr == nullptr) pool_ptr = new ThreadPool();
+  return *pool_ptr;
+}
+
+// Calls fn(t, begin, end) with [begin, end) the t-th of nt equal slices of [0, n).
+template <typename Fn>
+void parallel_slices(int nt, int64_t n, Fn&& fn) {
+  pool().run(nt, [&](int t) { fn(t, n * t / nt, n * (t + 1) / nt); });
+}
 
 template <typename S>
 struct Camera {
@@ -436,8 +509,8 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   ws.depth.resize(N);
   std::vector<uint8_t> live(N);
 
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-  for (int64_t i = 0; i < N; ++i) {
+  parallel_slices(nthreads, N, [&](int, int64_t i0, int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
     ProjOne<S> o;
     project_one(P, cam, i, o);
     radii[i] = o.live ? o.radius : 0;
@@ -471,6 +544,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
     for (int r = 0; r < 3; ++r) f[4 + C + r] = o.normal[r];
     f[7 + C] = std::abs(o.nm);
   }
+  });
   timer.lap("project");
 
   // Depth order of the live Gaussians, ties by index.
@@ -492,32 +566,26 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   int32_t* offsets = offsets_t.data_ptr<int32_t>();
   const int nlive = static_cast<int>(ids.size());
   const int32_t* rect = ws.rect.data();
-#pragma omp parallel num_threads(nthreads)
-  {
-    const int nt = omp_get_num_threads(), t = omp_get_thread_num();
-    const int r0 = cam.tiles_y * t / nt, r1 = cam.tiles_y * (t + 1) / nt;
+  parallel_slices(nthreads, cam.tiles_y, [&](int, int64_t r0, int64_t r1) {
     for (int j = 0; j < nlive; ++j) {
       const int32_t* rc = rect + 4 * ids[j];
-      const int y0 = std::max(rc[1], r0), y1 = std::min(rc[3], r1);
+      const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
       for (int ty = y0; ty < y1; ++ty)
         for (int tx = rc[0]; tx < rc[2]; ++tx) ++offsets[ty * cam.tiles_x + tx + 1];
     }
-  }
+  });
   for (int tIdx = 0; tIdx < ntiles; ++tIdx) offsets[tIdx + 1] += offsets[tIdx];
   auto tile_ids_t = torch::empty({offsets[ntiles]}, iopt);
   int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
-#pragma omp parallel num_threads(nthreads)
-  {
-    const int nt = omp_get_num_threads(), t = omp_get_thread_num();
-    const int r0 = cam.tiles_y * t / nt, r1 = cam.tiles_y * (t + 1) / nt;
+  parallel_slices(nthreads, cam.tiles_y, [&](int, int64_t r0, int64_t r1) {
     std::vector<int32_t> cursor(offsets + r0 * cam.tiles_x, offsets + r1 * cam.tiles_x);
     for (int j = 0; j < nlive; ++j) {
       const int32_t* rc = rect + 4 * ids[j];
-      const int y0 = std::max(rc[1], r0), y1 = std::min(rc[3], r1);
+      const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
       for (int ty = y0; ty < y1; ++ty)
         for (int tx = rc[0]; tx < rc[2]; ++tx) tile_ids[cursor[(ty - r0) * cam.tiles_x + tx]++] = ids[j];
     }
-  }
+  });
   timer.lap("bin");
 
   auto color_t = torch::empty({H, W, 3}, fopt);
@@ -534,8 +602,8 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   int32_t* lastp = last_t.data_ptr<int32_t>();
   const S bg[3] = {P.background[0], P.background[1], P.background[2]};
 
-#pragma omp parallel num_threads(nthreads)
-  {
+  std::atomic<int> next_tile{0};
+  pool().run(nthreads, [&](int) {
     using V = VF<S>;
     using Mk = VM<S>;
     std::vector<V> acc(static_cast<size_t>(F) * TILE);  // [F][row] blended features
@@ -543,8 +611,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
     Mk act[TILE], last[TILE];
     bool row_alive[TILE];
     V px;
-#pragma omp for schedule(dynamic, 1)
-    for (int tIdx = 0; tIdx < ntiles; ++tIdx) {
+    for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
@@ -614,7 +681,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
         }
       }
     }
-  }
+  });
   timer.lap("raster");
   timer.report("forward");
   return {color_t, chan_t, alpha_t, depth_t, normal_t, plane_t, means2d_t, radii_t,
@@ -772,11 +839,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   S* gbuf_all = ws.grads.data();
   timer.lap("setup");
 
-#pragma omp parallel num_threads(nthreads)
-  {
+  std::atomic<int> next_tile{0};
+  pool().run(nthreads, [&](int t) {
     using V = VF<S>;
     using Mk = VM<S>;
-    const int t = omp_get_thread_num();
     S* gbuf = gbuf_all + static_cast<size_t>(t) * N * G;
     std::fill(gbuf, gbuf + static_cast<size_t>(N) * G, S(0));
     std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
@@ -787,8 +853,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     Mk last[TILE];
     int row_last[TILE];
     V px;
-#pragma omp for schedule(dynamic, 1)
-    for (int tIdx = 0; tIdx < ntiles; ++tIdx) {
+    for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
@@ -879,7 +944,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         }
       }
     }
-  }
+  });
   timer.lap("raster");
 
   auto dmeans_t = torch::zeros({N, 3}, fopt);
@@ -892,11 +957,9 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   S *dmeans = dmeans_t.data_ptr<S>(), *dquats = dquats_t.data_ptr<S>(), *dscales = dscales_t.data_ptr<S>();
   S *dopac = dopac_t.data_ptr<S>(), *dcolors = dcolors_t.data_ptr<S>(), *dchan = dchan_t.data_ptr<S>();
   S* dmeans2d = dmeans2d_t.data_ptr<S>();
-#pragma omp parallel num_threads(nthreads)
-  {
+  parallel_slices(nthreads, N, [&](int, int64_t i0, int64_t i1) {
     std::vector<S> sum(G);
-#pragma omp for schedule(static)
-    for (int64_t i = 0; i < N; ++i) {
+    for (int64_t i = i0; i < i1; ++i) {
       std::fill(sum.begin(), sum.end(), S(0));
       for (int t = 0; t < nthreads; ++t) {
         const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
@@ -908,7 +971,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
       dmeans2d[2 * i + 1] = sum[1];
       project_one_backward(P, cam, i, sum.data(), sum.data() + GRAD_GEOM, dmeans, dquats, dscales, dopac, dcolors, dchan);
     }
-  }
+  });
   timer.lap("project");
   timer.report("backward");
   return {dmeans_t, dquats_t, dscales_t, dopac_t, dcolors_t, dchan_t, dmeans2d_t};
