@@ -187,6 +187,11 @@ def test_broken_folders(sam_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(LangsurfError, match="encoder.onnx: missing"):
         OnnxSamMaskGenerator(folder)
     config = json.loads((sam_dir / "config.json").read_text())
+    for name in ("encoder.onnx", "decoder.onnx"):
+        shutil.copy(sam_dir / name, folder / name)
+    (folder / "config.json").write_text(json.dumps({**config, "image_size": 1024}))
+    with pytest.raises(LangsurfError, match=r"encoder.onnx: pixel_values has shape \[1, 3, 64, 64\], config.json implies \[1, 3, 1024, 1024\]"):
+        OnnxSamMaskGenerator(folder)
     (folder / "config.json").write_text(json.dumps({**config, "kind": "clip"}))
     with pytest.raises(LangsurfError, match="describes a 'clip' model, not 'sam'"):
         OnnxSamMaskGenerator(folder)

@@ -20,7 +20,7 @@ import numpy as np
 
 from langsurf.errors import LangsurfError
 from langsurf.models.base import LEVELS
-from langsurf.models.onnx_session import check_image, export_hint, open_session, read_config
+from langsurf.models.onnx_session import check_image, check_shape, export_hint, open_session, read_config
 
 # embed(pixel_values [1, 3, S, S]) -> image embeddings [1, C, e, e], in whatever array type decode takes
 Embed = Callable[[np.ndarray], Any]
@@ -174,6 +174,7 @@ class OnnxSamMaskGenerator:
             model_dir / "decoder.onnx", {"image_embeddings": 4, "point_coords": 2},
             {"masks": 4, "iou_predictions": 2}, "sam",
         )
+        check_shape(self._encoder, model_dir / "encoder.onnx", "pixel_values", (1, 3, self.input_size, self.input_size), "sam")
         levels = next(o.shape[1] for o in self._decoder.get_outputs() if o.name == "masks")
         if isinstance(levels, int) and levels != len(LEVELS):
             raise LangsurfError(f"{model_dir / 'decoder.onnx'}: gives {levels} masks per point, expected "
