@@ -55,7 +55,7 @@ def main() -> None:
 
         def progress(task: str, done: int, total: int | None = None, **m: object) -> None:
             if "test_psnr" in m:
-                points.append({"iteration": done, "seconds": round(float(m["seconds"]), 1), "test_psnr": round(float(m["test_psnr"]), 2),
+                points.append({"iteration": done, "seconds": round(float(m["seconds"]), 1), "cpu_seconds": round(float(m["cpu_seconds"]), 1), "test_psnr": round(float(m["test_psnr"]), 2),
                                "test_ssim": round(float(m["test_ssim"]), 4), "gaussians": m["gaussians"]})
                 print(json.dumps(points[-1]), flush=True)
 
@@ -63,7 +63,7 @@ def main() -> None:
                              eval_every=args.eval_every if args.curve else 0)
         paths = TrainPaths(train_scene, args.work / f"fox_stage1_{iterations}.ply", test_scene=test_scene)
         r = run_train(paths, config, progress, force=True)
-        row = {"iterations": r.iterations, "seconds": round(r.seconds, 1), "minutes": round(r.seconds / 60, 2), "gaussians": r.gaussians,
+        row = {"iterations": r.iterations, "seconds": round(r.seconds, 1), "cpu_seconds": round(r.cpu_seconds, 1), "minutes": round(r.seconds / 60, 2), "gaussians": r.gaussians,
                "train_psnr": round(r.train_psnr, 2), "test_psnr": round(r.test_psnr, 2), "test_ssim": round(r.test_ssim, 4),
                "resolution": f"{r.width}x{r.height}", "ms_per_it": {k: round(1000 * v, 1) for k, v in r.timing.items()}, "curve": points}
         rows.append(row)

@@ -78,12 +78,12 @@ def main() -> None:
 
         def progress(task: str, done: int, total: int | None = None, **m: object) -> None:
             if "test_psnr" in m:
-                curve.append({"iteration": done, "seconds": round(float(m["seconds"]), 1), "test_psnr": round(float(m["test_psnr"]), 2), "gaussians": m["gaussians"]})
+                curve.append({"iteration": done, "seconds": round(float(m["seconds"]), 1), "cpu_seconds": round(float(m["cpu_seconds"]), 1), "test_psnr": round(float(m["test_psnr"]), 2), "gaussians": m["gaussians"]})
                 print(json.dumps({"variant": variant, **curve[-1]}), flush=True)
 
         r = run_train(paths, config, progress, force=True)
         row = {
-            "variant": variant, "iterations": r.iterations, "seconds": round(r.seconds, 1), "gaussians": r.gaussians,
+            "variant": variant, "iterations": r.iterations, "seconds": round(r.seconds, 1), "cpu_seconds": round(r.cpu_seconds, 1), "gaussians": r.gaussians,
             "train_psnr": round(r.train_psnr, 2), "test_psnr": round(r.test_psnr, 2), "test_ssim": round(r.test_ssim, 4),
             "ms_per_it": {k: round(1000 * v, 1) for k, v in r.timing.items()}, "curve": curve,
             **{k: round(v, 2) for k, v in normal_angles(paths.out, data / "scene.h5", data / "gt", args.backend).items()},

@@ -112,7 +112,8 @@ class TrainResult:
     checkpoint: Path
     up_to_date: bool
     iterations: int
-    seconds: float
+    seconds: float  # wall-clock training time (evaluation excluded)
+    cpu_seconds: float  # process CPU time of the training loop (all threads): a load-independent cost
     gaussians: int
     train_psnr: float
     test_psnr: float  # NaN when there are no test views
@@ -317,7 +318,7 @@ def run_stage1(paths: TrainPaths, config: TrainConfig, progress: Progress = no_p
         previous = ply_format.read_provenance(paths.out)
         if previous.get("key") == key and "result" in previous:
             r = previous["result"]
-            return TrainResult(paths.out, paths.checkpoint, True, r["iterations"], r["seconds"], r["gaussians"],
+            return TrainResult(paths.out, paths.checkpoint, True, r["iterations"], r["seconds"], r.get("cpu_seconds", math.nan), r["gaussians"],
                                _nan(r["train_psnr"]), _nan(r["test_psnr"]), _nan(r["test_ssim"]), len(train_views),
                                len(test_views), w, h, r.get("timing", {}))
 
@@ -337,7 +338,8 @@ def run_stage1(paths: TrainPaths, config: TrainConfig, progress: Progress = no_p
         g = Gaussians.from_tensors(ck.params, ck.sh_degree)
         optimizer = make_optimizer(g, cfg, extent)
         optimizer.load_state_dict(ck.optimizer)
-        state, start, seconds_before = ck.densify, ck.iteration, float(ck.config.get("_seconds", 0.0))
+        state, start = ck.densify, ck.iteration
+        seconds_before, cpu_before = float(ck.config.get("_seconds", 0.0)), float(ck.config.get("_cpu_seconds", 0.0))
         ckpt_format.set_rng_state(ck.rng)
     else:
         torch.manual_seed(cfg.seed)
@@ -345,18 +347,18 @@ def run_stage1(paths: TrainPaths, config: TrainConfig, progress: Progress = no_p
         g = init_from_points(scene.points_xyz, scene.points_rgb, cfg.sh_degree, cfg.init_opacity,
                              bounds=(center - radius, center + radius), random_points=cfg.random_points, seed=cfg.seed)
         optimizer = make_optimizer(g, cfg, extent)
-        state, start, seconds_before = strategy.initialize_state(), 0, 0.0
+        state, start, seconds_before, cpu_before = strategy.initialize_state(), 0, 0.0, 0.0
 
-    def save(iteration: int, seconds: float) -> None:
+    def save(iteration: int, seconds: float, cpu_seconds: float) -> None:
         ckpt_format.write(paths.checkpoint, ckpt_format.Checkpoint(
             stage=1, iteration=iteration, params={k: v.detach().clone() for k, v in g.params.items()},
             sh_degree=g.sh_degree, optimizer=optimizer.state_dict(), densify=state, rng=ckpt_format.rng_state(),
-            config={**options, "_seconds": seconds}, key=key,
+            config={**options, "_seconds": seconds, "_cpu_seconds": cpu_seconds}, key=key,
         ))
 
     timing = {k: 0.0 for k in ("render", "loss", "backward", "step", "densify")}
     psnr_ema = math.nan
-    loop_start = time.perf_counter()
+    loop_start, cpu_start = time.perf_counter(), time.process_time()
     done = start
     with _catch_signals() as stop:
         for it in range(start, cfg.iterations):
@@ -384,33 +386,37 @@ def run_stage1(paths: TrainPaths, config: TrainConfig, progress: Progress = no_p
             p = losses.psnr(out.color.detach(), view.image)
             psnr_ema = p if math.isnan(psnr_ema) else 0.9 * psnr_ema + 0.1 * p
             seconds = seconds_before + time.perf_counter() - loop_start
+            cpu_seconds = cpu_before + time.process_time() - cpu_start
             metrics: dict[str, Any] = {"loss": float(loss.detach()), "psnr": psnr_ema, "gaussians": len(g)}
             if cfg.eval_every and done % cfg.eval_every == 0 and test_views:
+                t5, cpu_eval_start = time.perf_counter(), time.process_time()
                 metrics["test_psnr"], metrics["test_ssim"] = evaluate(g, test_views, sh_degree, background, cfg.backend)
-                metrics["seconds"] = seconds
+                metrics["seconds"], metrics["cpu_seconds"] = seconds, cpu_seconds
                 loop_start += time.perf_counter() - t5  # evaluation does not count as training time
+                cpu_start += time.process_time() - cpu_eval_start
             if done % 10 == 0 or done == cfg.iterations or "test_psnr" in metrics:
                 progress("train", done, cfg.iterations, **metrics)
             if stop.signal is not None:
-                save(done, seconds)
+                save(done, seconds, cpu_seconds)
                 raise KeyboardInterrupt(f"training interrupted at iteration {done}; checkpoint saved to {paths.checkpoint}, continue with --resume")
             if cfg.save_every and done % cfg.save_every == 0 and done < cfg.iterations:
-                save(done, seconds)
+                save(done, seconds, cpu_seconds)
     seconds = seconds_before + time.perf_counter() - loop_start
+    cpu_seconds = cpu_before + time.process_time() - cpu_start
     final_degree = min(max(cfg.iterations - 1, 0) // cfg.sh_every, cfg.sh_degree)
     train_psnr, _ = evaluate(g, train_views, final_degree, background, cfg.backend)
     test_psnr, test_ssim = evaluate(g, test_views, final_degree, background, cfg.backend)
     ran = max(done - start, 1)
     per_it = {k: v / ran for k, v in timing.items()}
-    result = TrainResult(paths.out, paths.checkpoint, False, cfg.iterations, seconds, len(g), train_psnr, test_psnr, test_ssim,
+    result = TrainResult(paths.out, paths.checkpoint, False, cfg.iterations, seconds, cpu_seconds, len(g), train_psnr, test_psnr, test_ssim,
                          len(train_views), len(test_views), w, h, per_it)
-    save(cfg.iterations, seconds)
+    save(cfg.iterations, seconds, cpu_seconds)
     provenance = {
         "key": key, "stage": 1, "inputs": inputs, "options": options,
         "frame": "world frame and units of the input poses of scene.h5",
         "normalization": {"center": [float(c) for c in scene.center], "scale": float(scene.scale)},
         "test_views": [v.name for v in test_views],
-        "result": {k: getattr(result, k) for k in ("iterations", "seconds", "gaussians", "train_psnr", "test_psnr", "test_ssim", "timing")},
+        "result": {k: getattr(result, k) for k in ("iterations", "seconds", "cpu_seconds", "gaussians", "train_psnr", "test_psnr", "test_ssim", "timing")},
     }
     ply_format.write(paths.out, gaussians_to_data(g, json.loads(json.dumps(provenance, default=_json_default))))
     return result
