@@ -111,8 +111,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("datasets", nargs="*", default=["fox", "fountain-P11", "sacre_coeur"])
     parser.add_argument("--json", action="store_true", help="one JSON object per dataset, one per line")
-    args, extra = parser.parse_known_args()
-    extra = [e for e in extra if e != "--"]
+    argv = sys.argv[1:]
+    split = argv.index("--") if "--" in argv else len(argv)
+    args, extra = parser.parse_args(argv[:split]), argv[split + 1 :]
     for name in args.datasets:
         row = run(name, extra)
         if args.json:
