@@ -178,9 +178,12 @@ struct Timer {
 
 // A small thread pool whose idle workers sleep on a condition variable. OpenMP's spinning barriers were
 // measured to waste the other core on this shared 2-core machine (2 threads ran 4x slower than 1 under load).
+// A worker that has not started by the time the caller finished its part is not waited for (under load a
+// sleeping thread can take milliseconds to be scheduled): jobs therefore hand out work dynamically, so the
+// caller alone can do all of it, and they must not rely on every thread id running.
 class ThreadPool {
  public:
-  // Runs fn(t) for t in [0, nt) on nt threads (the caller is t = 0); returns when all have finished.
+  // Runs fn(t) on up to nt threads (the caller is t = 0, always run); returns when every started one finished.
   void run(int nt, const std::function<void(int)>& fn) {
     if (nt <= 1) {
       fn(0);
@@ -193,13 +196,15 @@ class ThreadPool {
     }
     job_ = &fn;
     active_ = nt;
-    pending_ = nt - 1;
+    open_ = true;
+    started_ = finished_ = 0;
     ++generation_;
     lk.unlock();
     start_.notify_all();
     fn(0);
     lk.lock();
-    done_.wait(lk, [this] { return pending_ == 0; });
+    open_ = false;  // late workers skip this job
+    done_.wait(lk, [this] { return finished_ == started_; });
   }
 
  private:
@@ -209,11 +214,14 @@ class ThreadPool {
     for (;;) {
       start_.wait(lk, [&] { return generation_ != seen && id < active_; });
       seen = generation_;
+      if (!open_) continue;
+      ++started_;
       const std::function<void(int)>* job = job_;
       lk.unlock();
       (*job)(id);
       lk.lock();
-      if (--pending_ == 0) done_.notify_one();
+      ++finished_;
+      done_.notify_one();
     }
   }
   std::vector<std::thread> threads_;
@@ -221,7 +229,8 @@ class ThreadPool {
   std::condition_variable start_, done_;
   const std::function<void(int)>* job_ = nullptr;
   uint64_t generation_ = 0;
-  int active_ = 0, pending_ = 0;
+  int active_ = 0, started_ = 0, finished_ = 0;
+  bool open_ = false;
 };
 
 ThreadPool* pool_ptr = nullptr;
@@ -237,10 +246,19 @@ ThreadPool& pool() {
   return *pool_ptr;
 }
 
-// Calls fn(t, begin, end) with [begin, end) the t-th of nt equal slices of [0, n).
+// Calls fn(t, item) for every item in [0, n), each exactly once, handed out one at a time to the threads.
 template <typename Fn>
-void parallel_slices(int nt, int64_t n, Fn&& fn) {
-  pool().run(nt, [&](int t) { fn(t, n * t / nt, n * (t + 1) / nt); });
+void parallel_items(int nt, int64_t n, Fn&& fn) {
+  std::atomic<int64_t> next{0};
+  pool().run(nt, [&](int t) {
+    for (int64_t item; (item = next.fetch_add(1, std::memory_order_relaxed)) < n;) fn(t, item);
+  });
+}
+
+// Calls fn(begin, end) over [0, n) in chunks of `chunk` items, dynamically distributed.
+template <typename Fn>
+void parallel_chunks(int nt, int64_t n, int64_t chunk, Fn&& fn) {
+  parallel_items(nt, (n + chunk - 1) / chunk, [&](int, int64_t c) { fn(c * chunk, std::min(n, (c + 1) * chunk)); });
 }
 
 template <typename S>
@@ -509,7 +527,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   ws.depth.resize(N);
   std::vector<uint8_t> live(N);
 
-  parallel_slices(nthreads, N, [&](int, int64_t i0, int64_t i1) {
+  parallel_chunks(nthreads, N, 1024, [&](int64_t i0, int64_t i1) {
   for (int64_t i = i0; i < i1; ++i) {
     ProjOne<S> o;
     project_one(P, cam, i, o);
@@ -566,7 +584,8 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   int32_t* offsets = offsets_t.data_ptr<int32_t>();
   const int nlive = static_cast<int>(ids.size());
   const int32_t* rect = ws.rect.data();
-  parallel_slices(nthreads, cam.tiles_y, [&](int, int64_t r0, int64_t r1) {
+  const int64_t band = (cam.tiles_y + 2 * nthreads - 1) / (2 * nthreads);  // tile rows per work item
+  parallel_chunks(nthreads, cam.tiles_y, band, [&](int64_t r0, int64_t r1) {
     for (int j = 0; j < nlive; ++j) {
       const int32_t* rc = rect + 4 * ids[j];
       const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
@@ -577,7 +596,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   for (int tIdx = 0; tIdx < ntiles; ++tIdx) offsets[tIdx + 1] += offsets[tIdx];
   auto tile_ids_t = torch::empty({offsets[ntiles]}, iopt);
   int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
-  parallel_slices(nthreads, cam.tiles_y, [&](int, int64_t r0, int64_t r1) {
+  parallel_chunks(nthreads, cam.tiles_y, band, [&](int64_t r0, int64_t r1) {
     std::vector<int32_t> cursor(offsets + r0 * cam.tiles_x, offsets + r1 * cam.tiles_x);
     for (int j = 0; j < nlive; ++j) {
       const int32_t* rc = rect + 4 * ids[j];
@@ -840,9 +859,11 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   timer.lap("setup");
 
   std::atomic<int> next_tile{0};
+  std::vector<uint8_t> used(nthreads, 0);  // which per-thread buffers hold this call's gradients
   pool().run(nthreads, [&](int t) {
     using V = VF<S>;
     using Mk = VM<S>;
+    used[t] = 1;
     S* gbuf = gbuf_all + static_cast<size_t>(t) * N * G;
     std::fill(gbuf, gbuf + static_cast<size_t>(N) * G, S(0));
     std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
@@ -957,11 +978,12 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   S *dmeans = dmeans_t.data_ptr<S>(), *dquats = dquats_t.data_ptr<S>(), *dscales = dscales_t.data_ptr<S>();
   S *dopac = dopac_t.data_ptr<S>(), *dcolors = dcolors_t.data_ptr<S>(), *dchan = dchan_t.data_ptr<S>();
   S* dmeans2d = dmeans2d_t.data_ptr<S>();
-  parallel_slices(nthreads, N, [&](int, int64_t i0, int64_t i1) {
+  parallel_chunks(nthreads, N, 1024, [&](int64_t i0, int64_t i1) {
     std::vector<S> sum(G);
     for (int64_t i = i0; i < i1; ++i) {
       std::fill(sum.begin(), sum.end(), S(0));
       for (int t = 0; t < nthreads; ++t) {
+        if (!used[t]) continue;
         const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
 #pragma GCC ivdep
         for (int q = 0; q < G; ++q) sum[q] += src[q];
