@@ -48,3 +48,15 @@ def test_open_h5_rejects_truncated_file(tmp_path: Path) -> None:
     with pytest.raises(LangsurfError, match="not a readable HDF5"):
         with open_h5(path, "langsurf.scene", (1,)):
             pass
+
+
+def test_atomic_path_gives_the_umask_mode(tmp_path: Path) -> None:
+    import os
+
+    old = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "a.txt") as tmp:
+            tmp.write_text("x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
