@@ -129,10 +129,12 @@ def test_generate_levels_of_image_size(sam_dir: Path) -> None:
                 assert mask.shape == (height, width) and mask.dtype == bool and mask.any()
 
 
-def test_default_options_are_langsplat() -> None:
+def test_default_options_are_langsplat(sam_dir: Path) -> None:
     options = AutoMaskOptions()
     assert (options.points_per_side, options.pred_iou_thresh, options.stability_score_thresh,
             options.box_nms_thresh) == (32, 0.7, 0.85, 0.7)
+    recorded = json.loads(json.dumps(OnnxSamMaskGenerator(sam_dir).options()))  # what extract-hcam records
+    assert recorded["points_per_side"] == 32 and recorded["input_size"] == tm.SAM_IMAGE_SIZE
 
 
 def _torch_reference(sam_dir: Path) -> tuple[torch.nn.Module, torch.nn.Module]:

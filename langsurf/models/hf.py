@@ -8,6 +8,8 @@ downloaded unless a hub id is given.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -36,14 +38,18 @@ class HFClipEncoder:
         self.name = f"transformers:{name_or_dir}"
         self.dim = int(model.config.projection_dim)
         self.input_size = (vision.image_size, vision.image_size)
-        grid = (vision.image_size // vision.patch_size,) * 2
+        self.grid = (vision.image_size // vision.patch_size,) * 2
         bos, eos, pad = clip_special_ids(tokenizer)
         self.tokenizer = ClipTokenizer(tokenizer.backend_tokenizer, bos, eos, pad,
                                        model.config.text_config.max_position_embeddings)
         self._mean, self._std = processor_mean_std(transformers, str(name_or_dir), (OPENAI_CLIP_MEAN, OPENAI_CLIP_STD))
         self._device = _device()
-        self._vision = MaskClipVision(model, grid).to(self._device).eval()
+        self._vision = MaskClipVision(model, self.grid).to(self._device).eval()
         self._text = ClipText(model, eos).to(self._device).eval()
+
+    def options(self) -> dict[str, object]:
+        """What extract-hcam records about this backend."""
+        return {"input_size": list(self.input_size), "grid": list(self.grid), "device": str(self._device)}
 
     @torch.no_grad()
     def encode_image(self, image: np.ndarray) -> np.ndarray:
@@ -65,12 +71,16 @@ class HFSamMaskGenerator:
         transformers = load_transformers()
         model = from_pretrained(transformers.SamModel, str(name_or_dir), "SAM", "sam").eval()
         self.name = f"transformers:{name_or_dir}"
-        self.options = options
+        self.auto_options = options
         self.input_size = int(model.config.vision_config.image_size)
         self._mean, self._std = processor_mean_std(transformers, str(name_or_dir), (IMAGENET_MEAN, IMAGENET_STD))
         self._device = _device()
         self._encoder = SamEncoder(model).to(self._device).eval()
         self._decoder = SamDecoder(model).to(self._device).eval()
+
+    def options(self) -> dict[str, object]:
+        """What extract-hcam records about this backend."""
+        return {"input_size": self.input_size, "device": str(self._device), **dataclasses.asdict(self.auto_options)}
 
     @torch.no_grad()
     def _embed(self, pixels: np.ndarray) -> torch.Tensor:
@@ -83,4 +93,4 @@ class HFSamMaskGenerator:
 
     def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
         """image [H, W, 3] uint8 -> {"s", "m", "l": lists of bool [H, W] masks}."""
-        return automatic_masks(image, self._embed, self._decode, self.input_size, self._mean, self._std, self.options)
+        return automatic_masks(image, self._embed, self._decode, self.input_size, self._mean, self._std, self.auto_options)

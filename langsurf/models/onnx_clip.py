@@ -46,6 +46,7 @@ class OnnxClipEncoder:
         self.input_size = (int(config["image_size"][0]), int(config["image_size"][1]))
         self.grid = (int(config["grid"][0]), int(config["grid"][1]))
         self._mean, self._std = tuple(config["image_mean"]), tuple(config["image_std"])
+        self.source = str(config.get("source", ""))
         self._vision = open_session(model_dir / "vision.onnx", {"pixel_values": 4}, {"dense_features": 4}, "clip")
         self._text = open_session(model_dir / "text.onnx", {"input_ids": 2}, {"text_embeds": 2}, "clip")
         context = int(config["context_length"])
@@ -57,6 +58,10 @@ class OnnxClipEncoder:
             model_dir / "tokenizer.json", int(config["bos_token_id"]), int(config["eos_token_id"]),
             int(config["pad_token_id"]), context,
         )
+
+    def options(self) -> dict[str, object]:
+        """What extract-hcam records about this backend."""
+        return {"source": self.source, "input_size": list(self.input_size), "grid": list(self.grid)}
 
     def encode_image(self, image: np.ndarray) -> np.ndarray:
         """image [H, W, 3] uint8 -> [D, h, w] float32 (the folder's grid), L2-normalised over D."""

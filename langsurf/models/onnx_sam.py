@@ -10,6 +10,7 @@ The folder is what `langsurf models export sam` writes (graphs in export.py).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,13 +150,9 @@ def automatic_masks(
             found[level].append((masks[nonempty], iou[confident, k][keep][nonempty]))
     result: dict[str, list[np.ndarray]] = {}
     for level in LEVELS:
-        if not found[level]:
-            result[level] = []
-            continue
-        masks = np.concatenate([m for m, _ in found[level]])
-        scores = np.concatenate([s for _, s in found[level]])
-        keep = box_nms(mask_boxes(masks), scores, options.box_nms_thresh) if len(masks) else []
-        result[level] = [masks[i] for i in keep]
+        masks = np.concatenate([np.zeros((0, height, width), bool)] + [m for m, _ in found[level]])
+        scores = np.concatenate([np.zeros(0, np.float32)] + [s for _, s in found[level]])
+        result[level] = [masks[i] for i in box_nms(mask_boxes(masks), scores, options.box_nms_thresh)]
     return result
 
 
@@ -166,7 +163,8 @@ class OnnxSamMaskGenerator:
         model_dir = Path(model_dir)
         config = read_config(model_dir, "sam", ("image_size", "image_mean", "image_std"))
         self.name = f"onnx:{model_dir}"
-        self.options = options
+        self.auto_options = options
+        self.source = str(config.get("source", ""))
         self.input_size = int(config["image_size"])
         self._mean, self._std = tuple(config["image_mean"]), tuple(config["image_std"])
         self._encoder = open_session(model_dir / "encoder.onnx", {"pixel_values": 4}, {"image_embeddings": 4}, "sam")
@@ -180,6 +178,10 @@ class OnnxSamMaskGenerator:
             raise LangsurfError(f"{model_dir / 'decoder.onnx'}: gives {levels} masks per point, expected "
                                 f"SAM's {len(LEVELS)} multimask outputs; {export_hint('sam')}")
 
+    def options(self) -> dict[str, Any]:
+        """What extract-hcam records about this backend."""
+        return {"source": self.source, "input_size": self.input_size, **dataclasses.asdict(self.auto_options)}
+
     def _embed(self, pixels: np.ndarray) -> np.ndarray:
         return self._encoder.run(["image_embeddings"], {"pixel_values": pixels})[0]
 
@@ -190,4 +192,4 @@ class OnnxSamMaskGenerator:
 
     def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
         """image [H, W, 3] uint8 -> {"s", "m", "l": lists of bool [H, W] masks}."""
-        return automatic_masks(image, self._embed, self._decode, self.input_size, self._mean, self._std, self.options)
+        return automatic_masks(image, self._embed, self._decode, self.input_size, self._mean, self._std, self.auto_options)
