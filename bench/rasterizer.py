@@ -11,6 +11,8 @@ spread over (0, 1) with many nearly opaque), SH degree 3 colours; the 640x480 vi
 the focal length. "C" counts blended channels: 3 = RGB only, 12 = RGB + 9 extra; depth, normal and plane
 distance are always rendered on top. The loss is a fixed random linear function of every output, so every
 gradient path runs. Times are medians over --runs after --warmup runs; the machine is shared, so they are noisy.
+"fwd+bwd CPU ms" is the process CPU time of one forward+backward (all threads together): less sensitive to
+other processes than wall time, but still inflated when they share the cores (hyper-threads, caches).
 The torch reference is slow: by default it is timed only at N <= --torch-max-n and 320x240.
 """
 
@@ -74,7 +76,7 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
     def loss(o):
         return sum((getattr(o, k) * weights[k]).sum() for k in names)
 
-    fwd, fwdbwd = [], []
+    fwd, fwdbwd, cpu = [], [], []
     for i in range(warmup + runs):
         with torch.no_grad():
             t0 = time.perf_counter()
@@ -82,12 +84,13 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
             t1 = time.perf_counter()
         for p in params.values():
             p.grad = None
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         loss(forward()).backward()
-        t3 = time.perf_counter()
+        t3, c3 = time.perf_counter(), time.process_time()
         if i >= warmup:
             fwd.append((t1 - t0) * 1e3)
             fwdbwd.append((t3 - t2) * 1e3)
+            cpu.append((c3 - c2) * 1e3)
     return dict(
         backend=backend,
         n=int(scene["means"].shape[0]),
@@ -96,7 +99,7 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
         channels=channels,
         forward_ms=round(statistics.median(fwd), 2),
         forward_backward_ms=round(statistics.median(fwdbwd), 2),
-    )
+    ), round(statistics.median(cpu), 2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     print(f"threads={torch.get_num_threads()}  runs={args.runs} (median)  warmup={args.warmup}", file=sys.stderr)
-    header = f"{'backend':8} {'N':>7} {'size':>8} {'C':>3} {'forward ms':>11} {'fwd+bwd ms':>11} {'speed-up':>9}"
+    header = f"{'backend':8} {'N':>7} {'size':>8} {'C':>3} {'forward ms':>11} {'fwd+bwd ms':>11} {'fwd+bwd CPU ms':>15}"
     print(header)
     for n in args.n:
         scene = make_scene(n)
@@ -130,11 +133,15 @@ def main(argv: list[str] | None = None) -> int:
                     if be == "torch" and (n > args.torch_max_n or size not in args.torch_sizes):
                         continue
                     runs, warm = (3, 1) if be == "torch" else (args.runs, args.warmup)
-                    row = time_case(be, scene, cam, c, runs, warm)
+                    row, cpu_ms = time_case(be, scene, cam, c, runs, warm)
                     rows.append(row)
                     if be == "torch":
                         base = row
-                    print(f"{be:8} {n:>7} {size:>8} {c:>3} {row['forward_ms']:>11.2f} {row['forward_backward_ms']:>11.2f}", flush=True)
+                    print(
+                        f"{be:8} {n:>7} {size:>8} {c:>3} {row['forward_ms']:>11.2f} {row['forward_backward_ms']:>11.2f}"
+                        f" {cpu_ms:>15.2f}",
+                        flush=True,
+                    )
                 if base is not None:
                     for row in rows:
                         if row["backend"] != "torch" and (row["n"], row["width"], row["channels"]) == (n, w, c):
