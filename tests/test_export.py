@@ -7,7 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -115,4 +114,4 @@ def test_export_error_is_one_line_exit_2(tmp_path: Path) -> None:
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
     assert "checkpoint folder not found" in lines[0] or "transformers package is not installed" in lines[0]
-    assert not np.any([p.name.startswith(".out") for p in tmp_path.iterdir()])
+    assert not any(p.name.startswith(".out") for p in tmp_path.iterdir())
