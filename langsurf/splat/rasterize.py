@@ -59,7 +59,10 @@ class RenderOutput:
     depth: Tensor  # [H, W] blended camera z
     normal: Tensor  # [H, W, 3] blended camera-space normal (shortest axis, flipped toward the camera)
     plane_distance: Tensor  # [H, W] blended |n · μ_cam|
-    means2d: Tensor  # [N, 2] projected means in pixels; .grad = dL/d(means2d) after backward
+    # [N, 2] projected means in pixels (meaningful where radii > 0); after backward, .grad = dL/d(means2d), the
+    # screen-space gradient for densification. Read it, don't build losses on it: with the cpu and gsplat
+    # backends it is a leaf that receives that gradient, so a loss on it would not reach `means`.
+    means2d: Tensor
     radii: Tensor  # [N] int32 3-sigma radius in pixels, 0 = culled
 
 
