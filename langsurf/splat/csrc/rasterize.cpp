@@ -935,13 +935,18 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
             touched = true;
             std::fill(dacc.begin(), dacc.end(), V{} + S(0));
           }
-          const V* gpr = gpix.data() + r;
-          V gf = V{} + S(0);
-          for (int ch = 0; ch < F; ++ch) gf += gpr[ch * TILE] * f[ch];
           const V inv_om = S(1) / (S(1) - a);
           const V Tb = ok ? T[r] * inv_om : T[r];  // transmittance in front of this Gaussian
           const V aa = ok ? a : S(0);
           const V wgt = aa * Tb;
+          // One pass over the features: g . f for this Gaussian, and d/d(feature) += weight * g.
+          const V* gpr = gpix.data() + r;
+          V gf = V{} + S(0);
+          for (int ch = 0; ch < F; ++ch) {
+            const V gp = gpr[ch * TILE];
+            gf += gp * f[ch];
+            dfeat[ch] += wgt * gp;
+          }
           const V dal = ok ? Tb * gf - Racc[r] * inv_om : S(0);
           Racc[r] += wgt * gf;
           T[r] = Tb;
@@ -953,7 +958,6 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
           dgeo[3] += -(dx * dy) * dp;
           dgeo[4] += S(-0.5) * dy2 * dp;
           dgeo[5] += unclamped ? e * dal : S(0);
-          for (int ch = 0; ch < F; ++ch) dfeat[ch] += wgt * gpr[ch * TILE];
         }
         if (!touched) continue;
         S* out = gbuf + static_cast<size_t>(id) * G;
