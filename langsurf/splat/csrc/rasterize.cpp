@@ -19,21 +19,19 @@
 #include <ATen/Parallel.h>
 #include <pthread.h>
 
-#include <atomic>
-#include <condition_variable>
-#include <functional>
-#include <thread>
-
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
-#include <limits>
+#include <functional>
 #include <mutex>
 #include <optional>
+#include <thread>
 #include <type_traits>
 #include <vector>
 
@@ -465,7 +463,7 @@ template <typename S>
 struct Workspace {
   // Sort and bin.
   std::vector<uint32_t> keys, keys_tmp;
-  std::vector<int32_t> order, order_tmp, live_ids;
+  std::vector<int32_t> order_tmp, live_ids;
   std::vector<int32_t> rect;  // [N, 4] tile rectangle x0, y0, x1, y1
   std::vector<S> depth;
   std::vector<S> grads;  // per-thread backward gradient buffers
