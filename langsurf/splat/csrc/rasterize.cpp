@@ -678,6 +678,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
           const V w = ok ? a * T[r] : S(0);
           T[r] = ok ? Tn : T[r];
           last[r] = ok ? kk : last[r];
+          if (!any_lane(ok)) continue;  // e.g. every pixel the chord crosses has terminated
           V* ac = acc.data() + r;
           for (int ch = 0; ch < F; ++ch) ac[ch * TILE] += w * f[ch];
         }
