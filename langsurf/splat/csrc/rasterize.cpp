@@ -466,7 +466,8 @@ struct Workspace {
   std::vector<int32_t> order_tmp, live_ids;
   std::vector<int32_t> rect;  // [N, 4] tile rectangle x0, y0, x1, y1
   std::vector<S> depth;
-  std::vector<S> grads;  // per-thread backward gradient buffers
+  std::vector<S> grads;  // per-thread backward gradient buffers [thread][N][G], valid where `seen`
+  std::vector<uint8_t> seen;  // [thread][N]: this thread wrote Gaussian i's gradient row in this call
 };
 
 template <typename S>
@@ -854,7 +855,9 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   const S bg[3] = {P.background[0], P.background[1], P.background[2]};
 
   ws.grads.resize(static_cast<size_t>(nthreads) * N * G);
+  ws.seen.resize(static_cast<size_t>(nthreads) * N);
   S* gbuf_all = ws.grads.data();
+  uint8_t* seen_all = ws.seen.data();
   timer.lap("setup");
 
   std::atomic<int> next_tile{0};
@@ -863,8 +866,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     using V = VF<S>;
     using Mk = VM<S>;
     used[t] = 1;
+    // Rows are written on a Gaussian's first touch and added to after, so the buffer is never zero-filled.
     S* gbuf = gbuf_all + static_cast<size_t>(t) * N * G;
-    std::fill(gbuf, gbuf + static_cast<size_t>(N) * G, S(0));
+    uint8_t* seen = seen_all + static_cast<size_t>(t) * N;
+    std::memset(seen, 0, static_cast<size_t>(N));
     std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
     std::vector<V> dacc(G);  // per-lane sums for one Gaussian: screen-space record (GRAD_GEOM), then features
     V* dgeo = dacc.data();
@@ -960,10 +965,15 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         }
         if (!touched) continue;
         S* out = gbuf + static_cast<size_t>(id) * G;
+        const bool first = !seen[id];
+        seen[id] = 1;
         for (int q = 0; q < G; q += TILE) {
-          V sum;
-          std::memcpy(&sum, out + q, sizeof(V));
-          sum += transpose_sum<S>(dacc.data() + q);
+          V sum = transpose_sum<S>(dacc.data() + q);
+          if (!first) {
+            V prev;
+            std::memcpy(&prev, out + q, sizeof(V));
+            sum += prev;
+          }
           std::memcpy(out + q, &sum, sizeof(V));
         }
       }
@@ -971,22 +981,28 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   });
   timer.lap("raster");
 
-  auto dmeans_t = torch::zeros({N, 3}, fopt);
-  auto dquats_t = torch::zeros({N, 4}, fopt);
-  auto dscales_t = torch::zeros({N, 3}, fopt);
-  auto dopac_t = torch::zeros({N}, fopt);
-  torch::Tensor dcolors_t = P.sh_degree >= 0 ? torch::zeros({N, P.K, 3}, fopt) : torch::zeros({N, 3}, fopt);
-  auto dchan_t = torch::zeros({N, C}, fopt);
-  auto dmeans2d_t = torch::zeros({N, 2}, fopt);
+  // Zeroed chunk by chunk below, while the chunk is being worked on (one pass over the memory, in cache).
+  const int KC = P.sh_degree >= 0 ? 3 * P.K : 3;
+  auto dmeans_t = torch::empty({N, 3}, fopt);
+  auto dquats_t = torch::empty({N, 4}, fopt);
+  auto dscales_t = torch::empty({N, 3}, fopt);
+  auto dopac_t = torch::empty({N}, fopt);
+  torch::Tensor dcolors_t = P.sh_degree >= 0 ? torch::empty({N, P.K, 3}, fopt) : torch::empty({N, 3}, fopt);
+  auto dchan_t = torch::empty({N, C}, fopt);
+  auto dmeans2d_t = torch::empty({N, 2}, fopt);
   S *dmeans = dmeans_t.data_ptr<S>(), *dquats = dquats_t.data_ptr<S>(), *dscales = dscales_t.data_ptr<S>();
   S *dopac = dopac_t.data_ptr<S>(), *dcolors = dcolors_t.data_ptr<S>(), *dchan = dchan_t.data_ptr<S>();
   S* dmeans2d = dmeans2d_t.data_ptr<S>();
   parallel_chunks(nthreads, N, 1024, [&](int64_t i0, int64_t i1) {
+    const int64_t n = i1 - i0;
+    auto zero = [&](S* p, int width) { std::memset(p + i0 * width, 0, sizeof(S) * n * width); };
+    zero(dmeans, 3), zero(dquats, 4), zero(dscales, 3), zero(dopac, 1), zero(dcolors, KC), zero(dchan, C);
+    zero(dmeans2d, 2);
     std::vector<S> sum(G);
     for (int64_t i = i0; i < i1; ++i) {
       std::fill(sum.begin(), sum.end(), S(0));
       for (int t = 0; t < nthreads; ++t) {
-        if (!used[t]) continue;
+        if (!used[t] || !seen_all[static_cast<size_t>(t) * N + i]) continue;
         const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
 #pragma GCC ivdep
         for (int q = 0; q < G; ++q) sum[q] += src[q];
