@@ -17,6 +17,9 @@
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <pthread.h>
 
 #include <algorithm>
@@ -95,6 +98,12 @@ inline VF<double> vexp(VF<double> x) {
 
 template <typename V>
 inline bool any_lane(V m) {
+#if defined(__AVX512F__)
+  if constexpr (sizeof(V) == 64) {  // one zmm register: a mask test instead of moving the lanes out
+    const __m512i v = reinterpret_cast<__m512i>(m);
+    return _mm512_test_epi32_mask(v, v) != 0;
+  }
+#endif
   uint64_t words[sizeof(V) / 8];
   std::memcpy(words, &m, sizeof(V));
   uint64_t any = 0;
