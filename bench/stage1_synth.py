@@ -60,7 +60,6 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/langsurf_stage1_synth"))
     ap.add_argument("--iterations", type=int, default=None, help="default: the automatic CPU schedule")
     ap.add_argument("--variants", default="flatten,no-flatten")
-    ap.add_argument("--skip-generate", action="store_true", help="reuse --work/synth as it is")
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--eval-every", type=int, default=0, help="also print test PSNR against training time every N iterations")
     ap.add_argument("--json", action="store_true")

@@ -124,3 +124,16 @@ def test_opacity_reset() -> None:
     state = strategy.initialize_state()
     strategy.step_post_backward(g.params, opt, state, 5, _info(10, torch.zeros(10, 2)), 64, 48, extent=1.0)
     torch.testing.assert_close(torch.sigmoid(g.params["opacity_logits"]), torch.full((10,), 0.01))
+
+
+def test_oriented_init_puts_the_short_axis_on_the_surface_normal() -> None:
+    from langsurf.splat.densify import _quat_to_rotmat
+
+    rng = torch.Generator().manual_seed(0)
+    pts = torch.rand(200, 3, generator=rng)
+    pts[:, 2] = 0.3  # a horizontal plane: normal ±z
+    g = init_from_points(pts.numpy(), (pts * 255).byte().numpy(), sh_degree=0, orient=True)
+    short = torch.argmin(g.params["log_scales"], dim=1)
+    axes = _quat_to_rotmat(g.quats)  # [N, 3, 3], columns = local axes
+    normal = axes[torch.arange(len(g)), :, short]
+    assert bool((normal[:, 2].abs() > 0.99).all())

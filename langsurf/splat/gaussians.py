@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 from torch import Tensor, nn
 
 # Order matters only for printing; every consumer looks parameters up by name.
@@ -100,10 +101,14 @@ def init_from_points(
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     random_points: int = 10_000,
     seed: int = 0,
+    orient: bool = False,
 ) -> Gaussians:
     """Initialise as 3DGS does: one isotropic Gaussian per point, scale = mean distance to its 3 nearest
     neighbours, identity rotation, opacity `init_opacity`, colour from the point.
 
+    With `orient` (for the flatten loss), each Gaussian's third axis is instead the normal of the plane through
+    its 8 nearest points (PCA) and that axis starts at half the scale: the flatten loss, which shrinks the
+    shortest axis, then flattens along the local surface normal rather than along the same world axis for all.
     With no points, `random_points` uniform points in `bounds` (lo [3], hi [3]) with random colours.
     """
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
@@ -125,10 +130,21 @@ def init_from_points(
         mean_dist = np.ones(1)
     mean_dist = np.maximum(mean_dist, 1e-7)
     k_sh = num_sh_bases(sh_degree)
+    log_scales = np.repeat(np.log(mean_dist)[:, None], 3, axis=1)
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    if orient and n >= 8:
+        _, idx = cKDTree(xyz).query(xyz, k=8)
+        local = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)  # [n, 8, 3]
+        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))  # ascending eigenvalues
+        rot = np.stack([vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]], axis=2)  # columns: tangents, normal
+        rot[:, :, 2] = np.cross(rot[:, :, 0], rot[:, :, 1])  # a proper rotation (det +1)
+        xyzw = Rotation.from_matrix(rot).as_quat()
+        quats = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+        log_scales[:, 2] -= np.log(2.0)
     tensors = {
         "means": torch.from_numpy(xyz).float(),
-        "log_scales": torch.from_numpy(np.log(mean_dist)).float()[:, None].repeat(1, 3),
-        "quats": torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(n, 1),
+        "log_scales": torch.from_numpy(log_scales).float(),
+        "quats": torch.from_numpy(quats).float(),
         "opacity_logits": torch.full((n,), math.log(init_opacity / (1 - init_opacity))),
         "sh_dc": rgb_to_sh(torch.from_numpy(colours).float())[:, None, :],
         "sh_rest": torch.zeros(n, k_sh - 1, 3),

@@ -345,7 +345,8 @@ def run_stage1(paths: TrainPaths, config: TrainConfig, progress: Progress = no_p
         torch.manual_seed(cfg.seed)
         center, radius = scene.center, extent
         g = init_from_points(scene.points_xyz, scene.points_rgb, cfg.sh_degree, cfg.init_opacity,
-                             bounds=(center - radius, center + radius), random_points=cfg.random_points, seed=cfg.seed)
+                             bounds=(center - radius, center + radius), random_points=cfg.random_points, seed=cfg.seed,
+                             orient=cfg.flatten_weight > 0)
         optimizer = make_optimizer(g, cfg, extent)
         state, start, seconds_before, cpu_before = strategy.initialize_state(), 0, 0.0, 0.0
 
