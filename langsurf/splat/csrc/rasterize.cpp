@@ -474,6 +474,7 @@ struct Workspace {
   std::vector<uint32_t> keys, keys_tmp;
   std::vector<int32_t> order_tmp, live_ids;
   std::vector<int32_t> rect;  // [N, 4] tile rectangle x0, y0, x1, y1
+  std::vector<int32_t> rect_sorted;  // [live, 4] the same, in depth order
   std::vector<S> depth;
   std::vector<S> grads;  // per-thread backward gradient buffers [thread][N][G], valid where `seen`
   std::vector<uint8_t> seen;  // [thread][N]: this thread wrote Gaussian i's gradient row in this call
@@ -591,11 +592,14 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   auto offsets_t = torch::zeros({ntiles + 1}, iopt);
   int32_t* offsets = offsets_t.data_ptr<int32_t>();
   const int nlive = static_cast<int>(ids.size());
-  const int32_t* rect = ws.rect.data();
+  // Every band walks all live rectangles: copied once into depth order, they are read sequentially.
+  ws.rect_sorted.resize(4 * static_cast<size_t>(nlive));
+  for (int j = 0; j < nlive; ++j) std::memcpy(&ws.rect_sorted[4 * j], &ws.rect[4 * static_cast<size_t>(ids[j])], 16);
+  const int32_t* rect = ws.rect_sorted.data();
   const int64_t band = (cam.tiles_y + 2 * nthreads - 1) / (2 * nthreads);  // tile rows per work item
   parallel_chunks(nthreads, cam.tiles_y, band, [&](int64_t r0, int64_t r1) {
     for (int j = 0; j < nlive; ++j) {
-      const int32_t* rc = rect + 4 * ids[j];
+      const int32_t* rc = rect + 4 * j;
       const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
       for (int ty = y0; ty < y1; ++ty)
         for (int tx = rc[0]; tx < rc[2]; ++tx) ++offsets[ty * cam.tiles_x + tx + 1];
@@ -607,7 +611,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   parallel_chunks(nthreads, cam.tiles_y, band, [&](int64_t r0, int64_t r1) {
     std::vector<int32_t> cursor(offsets + r0 * cam.tiles_x, offsets + r1 * cam.tiles_x);
     for (int j = 0; j < nlive; ++j) {
-      const int32_t* rc = rect + 4 * ids[j];
+      const int32_t* rc = rect + 4 * j;
       const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
       for (int ty = y0; ty < y1; ++ty)
         for (int tx = rc[0]; tx < rc[2]; ++tx) tile_ids[cursor[(ty - r0) * cam.tiles_x + tx]++] = ids[j];
