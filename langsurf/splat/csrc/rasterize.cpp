@@ -884,7 +884,8 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     uint8_t* seen = seen_all + static_cast<size_t>(t) * N;
     std::memset(seen, 0, static_cast<size_t>(N));
     std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
-    std::vector<V> dacc(G);  // per-lane sums for one Gaussian: screen-space record (GRAD_GEOM), then features
+    // Per-lane sums for one Gaussian: screen-space record (GRAD_GEOM), then features; the padding stays zero.
+    std::vector<V> dacc(G, V{} + S(0));
     V* dgeo = dacc.data();
     V* dfeat = dacc.data() + GRAD_GEOM;
     V T[TILE], Racc[TILE];
@@ -950,7 +951,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
           if (!any_lane(ok)) continue;
           if (!touched) {
             touched = true;
-            std::fill(dacc.begin(), dacc.end(), V{} + S(0));
+            std::fill(dacc.begin(), dacc.begin() + GRAD_GEOM + F, V{} + S(0));
           }
           const V inv_om = S(1) / (S(1) - a);
           const V Tb = ok ? T[r] * inv_om : T[r];  // transmittance in front of this Gaussian
