@@ -58,7 +58,7 @@ class ColmapConfig:
     mapper: str = "incremental"  # one of MAPPERS
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model SfM estimates (one of SFM_CAMERA_MODELS)
     single_camera: bool | None = None  # one camera for all photos; None: one when all photos share a size
-    max_image_size: int = 1280  # SIFT runs on photos downscaled to this longest side (px); COLMAP: 3200
+    max_image_size: int = 1024  # SIFT runs on photos downscaled to this longest side (px); COLMAP: 3200
     threads: int = -1  # -1: all cores
     force: bool = False  # redo even if scene.h5 is up to date
 
