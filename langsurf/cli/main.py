@@ -33,24 +33,16 @@ def _root(
 
 
 # Commands, in pipeline order. Each module defines one function per command.
-from langsurf.cli import info as _info  # noqa: E402
-from langsurf.cli import synth as _synth  # noqa: E402
-from langsurf.cli import models as _models  # noqa: E402
-from langsurf.cli import colmap as _colmap  # noqa: E402
-from langsurf.cli import extract_hcam as _extract_hcam  # noqa: E402
-from langsurf.cli import fit_autoencoder as _fit_autoencoder  # noqa: E402
-from langsurf.cli import train as _train  # noqa: E402
-from langsurf.cli import render as _render  # noqa: E402
+from langsurf.cli import colmap, extract_hcam, fit_autoencoder, info, models, render, synth, train  # noqa: E402
 
-app.command("info")(_info.info)
-app.command("synth")(_synth.synth)
-app.add_typer(_models.app, name="models")
-app.command("colmap")(_colmap.colmap)
-app.command("extract-hcam")(_extract_hcam.extract_hcam)
-app.command("fit-autoencoder")(_fit_autoencoder.fit_autoencoder)
-app.command("train")(_train.train)
-app.command("render")(_render.render)
-
+app.command("synth")(synth.synth)
+app.command("colmap")(colmap.colmap)
+app.command("extract-hcam")(extract_hcam.extract_hcam)
+app.command("fit-autoencoder")(fit_autoencoder.fit_autoencoder)
+app.command("train")(train.train)
+app.command("render")(render.render)
+app.add_typer(models.app, name="models")
+app.command("info")(info.info)
 
 def main() -> None:
     """Run the CLI: bad input is one line on stderr and exit code 2; a bug keeps its traceback (exit 1)."""
