@@ -8,9 +8,19 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 LEVELS = ("s", "m", "l")  # mask hierarchy, finest to coarsest
+
+
+def fit_within(image: np.ndarray, max_size: int) -> np.ndarray:
+    """image [H, W, C] downscaled (area filter) so that its longest side is at most `max_size` (0: unchanged)."""
+    h, w = image.shape[:2]
+    if not max_size or max(h, w) <= max_size:
+        return image
+    f = max_size / max(h, w)
+    return cv2.resize(image, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
 
 
 class DenseEncoder(Protocol):

@@ -10,12 +10,13 @@ fraction of the image) are left out.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage import graph
 from skimage.color import rgb2lab
 from skimage.segmentation import felzenszwalb
+
+from langsurf.models.base import fit_within
 
 
 class ClassicMaskGenerator:
@@ -62,9 +63,7 @@ class ClassicMaskGenerator:
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected an [H, W, 3] RGB image, got shape {image.shape}")
         full_h, full_w = image.shape[:2]
-        if self.max_size and max(full_h, full_w) > self.max_size:
-            f = self.max_size / max(full_h, full_w)
-            image = cv2.resize(image, (max(1, round(full_w * f)), max(1, round(full_h * f))), interpolation=cv2.INTER_AREA)
+        image = fit_within(image, self.max_size)
         h, w = image.shape[:2]
         scale = self.scale * np.sqrt(h * w / (320 * 240))
         min_size = max(4, int(self.min_area * h * w))

@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import re
 
-import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage.color import rgb2lab
 
 from langsurf.errors import LangsurfError
+from langsurf.models.base import fit_within
 
 # name -> sRGB of its prototype. The first twelve are the object categories of the synthetic scenes; the rest
 # are common floor/wall colours so that a beige wall does not have to be called white or orange.
@@ -124,10 +124,7 @@ class PaletteEncoder:
         (h, w = H, W up to max_size)."""
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected an [H, W, 3] RGB image, got shape {image.shape}")
-        h, w = image.shape[:2]
-        if self.max_size and max(h, w) > self.max_size:
-            f = self.max_size / max(h, w)
-            image = cv2.resize(image, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
+        image = fit_within(image, self.max_size)
         rgb = image.astype(np.float32) / 255.0
         if self.blur_sigma > 0:
             rgb = gaussian_filter(rgb, sigma=(self.blur_sigma, self.blur_sigma, 0))

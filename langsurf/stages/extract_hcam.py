@@ -28,7 +28,7 @@ from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
 from langsurf.formats.hcam import Hcam, HcamImage
-from langsurf.models.base import LEVELS, DenseEncoder, MaskGenerator
+from langsurf.models.base import LEVELS, DenseEncoder, MaskGenerator, fit_within
 from langsurf.models.registry import make_encoder, make_mask_generator
 from langsurf.progress import Progress, no_progress
 
@@ -148,11 +148,7 @@ def load_image(path: Path, max_size: int) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise LangsurfError(f"{path}: not a readable image")
-    h, w = bgr.shape[:2]
-    if max_size and max(h, w) > max_size:
-        s = max_size / max(h, w)
-        bgr = cv2.resize(bgr, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(fit_within(bgr, max_size), cv2.COLOR_BGR2RGB)
 
 
 def extract_image(
