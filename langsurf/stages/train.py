@@ -26,7 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import checkpoint as ckpt_format
