@@ -57,8 +57,8 @@ def evaluate(data: Path, encoder_spec: str) -> dict:
             gt = category == k
             if not gt.any():
                 continue
-            maps = {lv: rel.segment_relevancy(img.seg[lv], rel.relevancy(img.features[lv], queries[name], negatives)) for lv in LEVELS}
-            pred, level = rel.predict_mask(maps, smooth_size=5)
+            maps = rel.level_maps(img.seg, img.features, queries[name], negatives)
+            pred, level = rel.predict_mask(maps, rel.SMOOTH_SIZE)
             ious[name].append(rel.iou(pred, gt))
             chosen[level] += 1
         for i in np.unique(instance[instance >= 0]):

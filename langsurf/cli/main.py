@@ -33,12 +33,13 @@ def _root(
 
 
 # Commands, in pipeline order. Each module defines one function per command.
-from langsurf.cli import colmap, extract_hcam, fit_autoencoder, info, models, render, synth, train  # noqa: E402
+from langsurf.cli import colmap, extract_hcam, fit_autoencoder, info, models, query, render, synth, train  # noqa: E402
 
 app.command("synth")(synth.synth)
 app.command("colmap")(colmap.colmap)
 app.command("extract-hcam")(extract_hcam.extract_hcam)
 app.command("fit-autoencoder")(fit_autoencoder.fit_autoencoder)
+app.command("query")(query.query)
 app.command("train")(train.train)
 app.command("render")(render.render)
 app.add_typer(models.app, name="models")

@@ -22,6 +22,7 @@ HDF5 layout (FORMAT_VERSION 1)
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -118,17 +119,20 @@ def write(path: str | os.PathLike, hcam: Hcam) -> None:
                     g[f"latent_{level}"] = img.latents[level].astype(np.float32)
 
 
-def read(path: str | os.PathLike, maps: bool = True) -> Hcam:
-    """Read and validate an hcam.h5 (with maps=False the segment maps are not loaded: features only)."""
+def read(path: str | os.PathLike, maps: bool | Collection[str] = True) -> Hcam:
+    """Read and validate an hcam.h5. maps: load every segment map (True), none (False: features only), or
+    only those of the images named (the others get empty `seg`)."""
     with open_h5(path, KIND, (FORMAT_VERSION,)) as f:
         images = []
         for key in sorted(f["images"]):
             g = f["images"][key]
             has_latents = all(f"latent_{level}" in g for level in LEVELS)
+            name = _str(g.attrs["name"])
+            load_maps = maps if isinstance(maps, bool) else name in maps
             images.append(HcamImage(
-                name=_str(g.attrs["name"]),
+                name=name,
                 digest=_str(g.attrs["digest"]),
-                seg={level: g[f"seg_{level}"][()] for level in LEVELS} if maps else {},
+                seg={level: g[f"seg_{level}"][()] for level in LEVELS} if load_maps else {},
                 features={level: g[f"feat_{level}"][()].astype(np.float32) for level in LEVELS},
                 latents={level: g[f"latent_{level}"][()] for level in LEVELS} if has_latents else None,
                 width=int(g.attrs["width"]),

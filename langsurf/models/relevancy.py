@@ -20,6 +20,7 @@ from langsurf.models.base import DenseEncoder
 CANONICAL_NEGATIVES = ("object", "things", "stuff", "texture")
 TEMPERATURE = 10.0
 THRESHOLD = 0.4
+SMOOTH_SIZE = 5  # box filter side in pixels of hcam.h5's maps (bench/hcam.py's mIoU uses it)
 
 
 def negative_embeddings(encoder: DenseEncoder) -> np.ndarray:
@@ -52,6 +53,16 @@ def segment_relevancy(
     return values[np.where(seg >= 0, seg, len(values) - 1)]
 
 
+def level_maps(
+    seg: Mapping[str, np.ndarray],  # level -> [H, W] int segment index, -1 = none
+    features: Mapping[str, np.ndarray],  # level -> [M_level, D]
+    query: np.ndarray,  # [D]
+    negatives: np.ndarray,  # [K, D]
+) -> dict[str, np.ndarray]:
+    """level -> [H, W] relevancy map of one image: each segment's relevancy painted into its level's map."""
+    return {level: segment_relevancy(seg[level], relevancy(features[level], query, negatives)) for level in seg}
+
+
 def smooth(relevancy_map: np.ndarray, size: int) -> np.ndarray:
     """LangSplat's smoothing: the mean of the map and its size x size box filter."""
     if size <= 1:
@@ -67,15 +78,24 @@ def normalise(relevancy_map: np.ndarray) -> np.ndarray:
     return (relevancy_map - lo) / (hi - lo)
 
 
+def best_level(
+    maps: Mapping[str, np.ndarray],  # level -> [H, W] relevancy
+    smooth_size: int,
+) -> tuple[str, np.ndarray]:
+    """The level whose smoothed map has the highest maximum, and that map min-max normalised [H, W] in [0, 1]."""
+    smoothed = {level: smooth(m, smooth_size) for level, m in maps.items()}
+    level = max(smoothed, key=lambda k: float(smoothed[k].max()))
+    return level, normalise(smoothed[level])
+
+
 def predict_mask(
     maps: Mapping[str, np.ndarray],  # level -> [H, W] relevancy
     smooth_size: int,
     threshold: float = THRESHOLD,
 ) -> tuple[np.ndarray, str]:
     """The prompt's predicted mask [H, W] bool and the level chosen (highest maximum smoothed relevancy)."""
-    smoothed = {level: smooth(m, smooth_size) for level, m in maps.items()}
-    level = max(smoothed, key=lambda k: float(smoothed[k].max()))
-    return normalise(smoothed[level]) > threshold, level
+    level, normalised = best_level(maps, smooth_size)
+    return normalised > threshold, level
 
 
 def iou(pred: np.ndarray, gt: np.ndarray) -> float:

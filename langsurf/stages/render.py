@@ -12,6 +12,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol, TypeVar
 
 import cv2
 import numpy as np
@@ -50,7 +51,18 @@ class RenderResult:
     ssim: float = math.nan
 
 
-def _select(views: list[View], extra: list[View], spec: str, eval_split: str) -> list[tuple[str, View]]:
+class _Named(Protocol):
+    name: str
+
+
+V = TypeVar("V", bound=_Named)
+
+
+def select_views(views: list[V], extra: list[V], spec: str, eval_split: str) -> list[tuple[str, V]]:
+    """(split, view) pairs of `--views` spec: test, train, all or comma-separated indices / names of `views`.
+
+    `extra` views (a second test scene) are test views, selected by test and all only.
+    """
     train, test = split_views(views, eval_split)
     test_names = {v.name for v in test}
     tagged = [("test" if v.name in test_names else "train", v) for v in views] + [("test", v) for v in extra]
@@ -68,7 +80,7 @@ def _select(views: list[View], extra: list[View], spec: str, eval_split: str) ->
     return chosen
 
 
-def _png(path: Path, rgb: np.ndarray) -> None:
+def write_png(path: Path, rgb: np.ndarray) -> None:
     """Write an [H, W, 3] float image in [0, 1] as an 8-bit PNG, atomically."""
     px = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
     ok, encoded = cv2.imencode(".png", cv2.cvtColor(px, cv2.COLOR_RGB2BGR))
@@ -101,7 +113,7 @@ def run_render(paths: RenderPaths, config: RenderConfig, progress: Progress = no
     extra: list[View] = []
     if paths.test_scene is not None:
         extra, _ = load_views(paths.test_scene, scene_format.read(paths.test_scene), downscale)
-    selected = _select(views, extra, config.views, options.get("eval_split", "every8"))
+    selected = select_views(views, extra, config.views, options.get("eval_split", "every8"))
     if not selected:
         raise LangsurfError(f"--views {config.views}: no such views in {paths.scene} (trained with --eval-split none? use --views all)")
     g = data_to_gaussians(data)
@@ -116,10 +128,10 @@ def run_render(paths: RenderPaths, config: RenderConfig, progress: Progress = no
             stem = Path(view.name).with_suffix("").as_posix().replace("/", "_")
             alpha = out.alpha.numpy()
             normal = out.normal.numpy() / np.maximum(alpha, 1e-6)[..., None]
-            _png(paths.out_dir / f"{stem}_color.png", color.numpy())
-            _png(paths.out_dir / f"{stem}_depth.png", _depth_rgb(out.depth.numpy(), alpha))
-            _png(paths.out_dir / f"{stem}_normal.png", np.where(alpha[..., None] > 0.5, (normal + 1) / 2, 0.0))
-            _png(paths.out_dir / f"{stem}_compare.png", np.concatenate([view.image.numpy(), color.numpy()], axis=1))
+            write_png(paths.out_dir / f"{stem}_color.png", color.numpy())
+            write_png(paths.out_dir / f"{stem}_depth.png", _depth_rgb(out.depth.numpy(), alpha))
+            write_png(paths.out_dir / f"{stem}_normal.png", np.where(alpha[..., None] > 0.5, (normal + 1) / 2, 0.0))
+            write_png(paths.out_dir / f"{stem}_compare.png", np.concatenate([view.image.numpy(), color.numpy()], axis=1))
             progress("render", k + 1, len(selected), psnr=row["psnr"])
     result.psnr = float(np.mean([r["psnr"] for r in result.rows]))
     result.ssim = float(np.mean([r["ssim"] for r in result.rows]))

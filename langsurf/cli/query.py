@@ -1,0 +1,54 @@
+"""`langsurf query DATA --text TEXT --heatmaps DIR`: where a text is in the views (2D, from hcam.h5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from langsurf.cli.common import DataArg, JsonOpt, QuietOpt, print_summary, progress_display
+from langsurf.models.relevancy import THRESHOLD
+from langsurf.stages.query import QueryConfig, QueryPaths, run_query
+
+
+def query(
+    data: DataArg = Path("."),
+    text: Annotated[str, typer.Option("--text", help='What to look for, e.g. "red" (the built-in palette encoder knows colour words only).')] = "",
+    heatmaps: Annotated[Path, typer.Option("--heatmaps", help="Folder for the heatmap, mask and overlay PNGs per view and query.csv / query.json.")] = Path("heatmaps"),
+    out: Annotated[Optional[Path], typer.Option("--out", help="PLY point cloud of the 3D answer: needs `langsurf train --stage 2`, not in this version yet.")] = None,
+    views: Annotated[str, typer.Option("--views", help="test (every 8th image), train, all, or comma-separated image indices or names.")] = "test",
+    level: Annotated[str, typer.Option("--level", help="Mask level: auto (per view, the one with the highest relevancy, as LangSplat's mIoU), s, m or l.")] = "auto",
+    threshold: Annotated[float, typer.Option("--threshold", help="Mask threshold on the min-max normalised relevancy.")] = THRESHOLD,
+    scene: Annotated[Optional[Path], typer.Option("--scene", help="scene.h5 with the views (default DATA/scene.h5).")] = None,
+    hcam: Annotated[Optional[Path], typer.Option("--hcam", help="hcam.h5 with the segment features (default DATA/hcam.h5).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Write into a --heatmaps folder that holds other files.")] = False,
+    quiet: QuietOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Relevancy of a text to every s/m/l segment of hcam.h5 (LERF/LangSplat), per view: a heatmap, the mask of
+    the answer and an overlay on the photo. Works before any 3D training; the 3D answer (--out) needs stage 2."""
+    paths = QueryPaths(scene=scene or data / "scene.h5", hcam=hcam or data / "hcam.h5", heatmaps=heatmaps, out_ply=out)
+    config = QueryConfig(text=text, views=views, level=level, threshold=threshold, force=force)
+    with progress_display(quiet) as progress:
+        result = run_query(paths, config, progress)
+    if not as_json:
+        width = max(len(str(r["view"])) for r in result.rows)
+        print(f"{'view':<{width}}  split  level  max relevancy  mask area")
+        for r in result.rows:
+            print(f"{r['view']:<{width}}  {r['split']:<5}  {r['level']:<5}  {r['max_relevancy']:13.3f}  {100 * r['mask_area']:8.1f}%")
+    summary = {
+        "text": result.text,
+        "encoder": result.encoder,
+        "views": len(result.rows),
+        "level": ", ".join(f"{lv} ({n})" for lv, n in result.levels.items()),
+        "max_relevancy": result.max_relevancy,
+        "map_size": f"{result.width}x{result.height}",
+        "heatmaps": result.heatmaps,
+        "seconds": round(result.seconds, 2),
+    }
+    if as_json:
+        summary.update(level=result.levels, per_view=result.rows)
+    print_summary("query", summary, as_json)
+    if result.max_relevancy <= 0.5 and not quiet:
+        typer.echo(f"note: no segment is closer to {result.text!r} than to the canonical negatives in any view; the masks are the least unlikely regions, not a match", err=True)
