@@ -514,6 +514,81 @@ inline int floor_div_clamped(S v, int lo, int hi) {
   return static_cast<int>(f);
 }
 
+// Per-row lists of one tile: for each of its 16 rows, the positions (in the tile's depth-ordered list) of the
+// Gaussians whose alpha >= 1/255 ellipse meets that row's pixel centres, in depth order.
+class RowLists {
+ public:
+  // Also prefetches each Gaussian's feature record (F values), which the tile reads after the lists are built:
+  // the records are scattered over memory, and waiting for them was a fifth of the forward's time.
+  template <typename S>
+  void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, int x0, int y0, int tw, int th) {
+    cap_ = count;
+    pos_.resize(static_cast<size_t>(TILE) * std::max(count, 1));
+    std::fill(size_, size_ + TILE, 0);
+    const S first = S(x0) + S(0.5), lastx = S(x0 + tw - 1) + S(0.5);
+    const int64_t feat_bytes = static_cast<int64_t>(F) * sizeof(S);
+    for (int k = 0; k < count; ++k) {
+      if (k + 8 < count) {
+        __builtin_prefetch(geom + GEOM * static_cast<int64_t>(ids[k + 8]));
+        const char* f = reinterpret_cast<const char*>(feats + static_cast<int64_t>(F) * ids[k + 8]);
+        for (int64_t b = 0; b < feat_bytes; b += 64) __builtin_prefetch(f + b);
+        __builtin_prefetch(f + feat_bytes - 1);
+      }
+      const S* g = geom + GEOM * static_cast<int64_t>(ids[k]);
+      const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey2 = g[7];
+      const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
+      int r0, r1;
+      row_range(my - S(y0), g[6], th, r0, r1);
+      for (int r = r0; r < r1; ++r) {
+        const S dy = S(y0 + r) + S(0.5) - my;
+        // x-span of the ellipse A dx^2 + 2 B dx dy + C dy^2 <= k on this row
+        if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy * dy) * DoA2, first, lastx)) continue;
+        pos_[static_cast<size_t>(r) * cap_ + size_[r]++] = k;
+      }
+    }
+  }
+  const int32_t* row(int r) const { return pos_.data() + static_cast<size_t>(r) * cap_; }
+  int size(int r) const { return size_[r]; }
+
+ private:
+  std::vector<int32_t> pos_;  // [TILE][cap_]
+  int size_[TILE] = {};
+  int cap_ = 0;
+};
+
+// out[c0 + c] = sum_j w[j] * feats[ids[j]][c0 + c] for NC channels, the sums held in registers.
+template <typename S, int NC>
+inline void blend_chunk(const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, int c0, VF<S>* out) {
+  VF<S> acc[NC];
+  for (int c = 0; c < NC; ++c) acc[c] = VF<S>{} + S(0);
+  for (int j = 0; j < n; ++j) {
+    const S* f = feats + static_cast<int64_t>(F) * ids[j] + c0;
+    const VF<S> wj = w[j];
+    for (int c = 0; c < NC; ++c) acc[c] += wj * f[c];
+  }
+  for (int c = 0; c < NC; ++c) out[c0 + c] = acc[c];
+}
+
+template <typename S, int NC = 16>
+inline void blend_chunk_dispatch(int nc, const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, int c0,
+                                 VF<S>* out) {
+  if constexpr (NC > 0) {
+    if (nc == NC) return blend_chunk<S, NC>(w, ids, n, feats, F, c0, out);
+    return blend_chunk_dispatch<S, NC - 1>(nc, w, ids, n, feats, F, c0, out);
+  }
+}
+
+// out[c] = sum_j w[j] * feats[ids[j]][c] for all F channels, in as few register-sized chunks as possible.
+template <typename S>
+inline void blend_features(const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, VF<S>* out) {
+  const int chunks = (F + 15) / 16;
+  for (int k = 0, c0 = 0; k < chunks; ++k) {
+    const int nc = (F - c0 + (chunks - k) - 1) / (chunks - k);  // chunks as even as possible
+    blend_chunk_dispatch<S>(nc, w, ids, n, feats, F, c0, out);
+    c0 += nc;
+  }
+}
+
 template <typename S>
 std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam, torch::TensorOptions fopt) {
   Timer timer;
@@ -637,79 +712,65 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   pool().run(nthreads, [&](int) {
     using V = VF<S>;
     using Mk = VM<S>;
-    std::vector<V> acc(static_cast<size_t>(F) * TILE);  // [F][row] blended features
-    V T[TILE];
-    Mk act[TILE], last[TILE];
-    bool row_alive[TILE];
+    RowLists rows;
+    std::vector<V> wbuf;  // [entries of one row] blending weight of each contributing Gaussian, per pixel
+    std::vector<int32_t> wid;  // [entries of one row] its id
+    std::vector<V> acc(F);  // [F] blended features of one row
     V px;
     for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
-      std::fill(acc.begin(), acc.end(), V{} + S(0));
       for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
       Mk in_tile;
       for (int l = 0; l < TILE; ++l) in_tile[l] = l < tw ? -1 : 0;
-      for (int r = 0; r < TILE; ++r) {
-        T[r] = V{} + S(1);
-        last[r] = Mk{} + 0;
-        act[r] = r < th ? in_tile : Mk{} + 0;
-        row_alive[r] = r < th;
-      }
-      const int begin = offsets[tIdx], end = offsets[tIdx + 1];
-      for (int k = begin; k < end; ++k) {
-        if ((k - begin) % 8 == 7) {  // early termination: drop finished rows, stop when all are
-          bool alive = false;
-          for (int r = 0; r < th; ++r) alive |= (row_alive[r] = row_alive[r] && any_lane(act[r]));
-          if (!alive) break;
-        }
-        if (k + 4 < end) __builtin_prefetch(geom + GEOM * static_cast<int64_t>(tile_ids[k + 4]));
-        const int64_t id = tile_ids[k];
-        const S* g = geom + GEOM * id;
-        const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
-        const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
-        const S* f = feats + static_cast<int64_t>(F) * id;
-        const Mk kk = Mk{} + (k - begin + 1);
-        const V dx = px - mx;
-        const V dx2 = dx * dx;
-        int r0, r1;
-        row_range(my - S(y0), g[6], th, r0, r1);
-        for (int r = r0; r < r1; ++r) {
-          if (!row_alive[r]) continue;
-          const S dy = S(y0 + r) + S(0.5) - my;
-          const S dy2 = dy * dy;
-          // x-span of the ellipse A dx^2 + 2 B dx dy + C dy^2 <= k on this row
-          if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, px[0], px[tw - 1])) continue;
-          const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
+      const int begin = offsets[tIdx], count = offsets[tIdx + 1] - begin;
+      rows.build(geom, feats, F, tile_ids + begin, count, x0, y0, tw, th);
+      wbuf.resize(count);
+      wid.resize(count);
+      for (int r = 0; r < th; ++r) {
+        const S py = S(y0 + r) + S(0.5);
+        V T = V{} + S(1);
+        Mk act = in_tile, last = Mk{} + 0;
+        int n = 0;
+        const int32_t* list = rows.row(r);
+        const int m = rows.size(r);
+        for (int j = 0; j < m; ++j) {
+          if ((j & 7) == 7 && !any_lane(act)) break;  // early termination: every pixel of the row is done
+          if (j + 4 < m) __builtin_prefetch(geom + GEOM * static_cast<int64_t>(tile_ids[begin + list[j + 4]]));
+          const int pos = list[j];
+          const int32_t id = tile_ids[begin + pos];
+          const S* g = geom + GEOM * static_cast<int64_t>(id);
+          const S A = g[2], B = g[3], Cc = g[4], op = g[5];
+          const S dy = py - g[1];
+          const V dx = px - g[0];
+          const V power = S(-0.5) * (A * dx * dx + Cc * (dy * dy)) - (B * dy) * dx;
           const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
           V a = op * e;
           a = a < S(ALPHA_MAX) ? a : S(ALPHA_MAX);
-          Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & act[r];
-          const V Tn = T[r] * (S(1) - a);
+          Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & act;
+          const V Tn = T * (S(1) - a);
           const Mk stop = ok & (Tn < S(T_MIN));
           ok &= ~stop;
-          act[r] &= ~stop;
-          const V w = ok ? a * T[r] : S(0);
-          T[r] = ok ? Tn : T[r];
-          last[r] = ok ? kk : last[r];
-          if (!any_lane(ok)) continue;  // e.g. every pixel the chord crosses has terminated
-          V* ac = acc.data() + r;
-          for (int ch = 0; ch < F; ++ch) ac[ch * TILE] += w * f[ch];
+          act &= ~stop;
+          if (!any_lane(ok)) continue;
+          wbuf[n] = ok ? a * T : S(0);
+          wid[n++] = id;
+          T = ok ? Tn : T;
+          last = ok ? Mk{} + (pos + 1) : last;
         }
-      }
-      for (int r = 0; r < th; ++r) {
+        blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
         for (int l = 0; l < tw; ++l) {
           const int64_t o = static_cast<int64_t>(y0 + r) * W + (x0 + l);
-          const S Tp = T[r][l];
-          auto feat = [&](int ch) { return acc[ch * TILE + r][l]; };
+          const S Tp = T[l];
           tfinal[o] = Tp;
-          lastp[o] = static_cast<int32_t>(last[r][l]);
+          lastp[o] = static_cast<int32_t>(last[l]);
           alpha[o] = S(1) - Tp;
-          for (int ch = 0; ch < 3; ++ch) color[3 * o + ch] = feat(ch) + Tp * bg[ch];
-          for (int ch = 0; ch < C; ++ch) chan[C * o + ch] = feat(3 + ch);
-          depth[o] = feat(3 + C);
-          for (int r3 = 0; r3 < 3; ++r3) normal[3 * o + r3] = feat(4 + C + r3);
-          plane[o] = feat(7 + C);
+          for (int ch = 0; ch < 3; ++ch) color[3 * o + ch] = acc[ch][l] + Tp * bg[ch];
+          for (int ch = 0; ch < C; ++ch) chan[C * o + ch] = acc[3 + ch][l];
+          depth[o] = acc[3 + C][l];
+          for (int r3 = 0; r3 < 3; ++r3) normal[3 * o + r3] = acc[4 + C + r3][l];
+          plane[o] = acc[7 + C][l];
         }
       }
     }
