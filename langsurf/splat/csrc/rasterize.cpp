@@ -96,6 +96,18 @@ inline VF<double> vexp(VF<double> x) {
   return r;
 }
 
+// 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), where the target has
+// it; a division takes the divider ~8 cycles per vector, and the backward does one per Gaussian per row.
+inline VF<float> vrecip(VF<float> x) {
+#if defined(__AVX512F__)
+  const VF<float> r = reinterpret_cast<VF<float>>(_mm512_rcp14_ps(reinterpret_cast<__m512>(x)));
+  return r * (2.0f - x * r);
+#else
+  return 1.0f / x;
+#endif
+}
+inline VF<double> vrecip(VF<double> x) { return 1.0 / x; }
+
 template <typename V>
 inline bool any_lane(V m) {
 #if defined(__AVX512F__)
@@ -987,7 +999,15 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
       }
       const int begin = offsets[tIdx];
       for (int kk = max_last - 1; kk >= 0; --kk) {
-        if (kk >= 4) __builtin_prefetch(geom + GEOM * static_cast<int64_t>(tile_ids[begin + kk - 4]));
+        if (kk >= 8) {  // the records are scattered: fetch those of the Gaussian 8 steps ahead now
+          const int64_t ahead = tile_ids[begin + kk - 8];
+          __builtin_prefetch(geom + GEOM * ahead);
+          const char* fa = reinterpret_cast<const char*>(feats + static_cast<int64_t>(F) * ahead);
+          __builtin_prefetch(fa);
+          __builtin_prefetch(fa + F * sizeof(S) - 1);
+          const char* ga = reinterpret_cast<const char*>(gbuf + static_cast<size_t>(ahead) * G);
+          for (size_t b = 0; b < G * sizeof(S); b += 64) __builtin_prefetch(ga + b, 1);
+        }
         const int64_t id = tile_ids[begin + kk];
         const S* g = geom + GEOM * id;
         const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
@@ -1014,7 +1034,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
             touched = true;
             std::fill(dacc.begin(), dacc.begin() + GRAD_GEOM + F, V{} + S(0));
           }
-          const V inv_om = S(1) / (S(1) - a);
+          const V inv_om = vrecip(S(1) - a);
           const V Tb = ok ? T[r] * inv_om : T[r];  // transmittance in front of this Gaussian
           const V aa = ok ? a : S(0);
           const V wgt = aa * Tb;
