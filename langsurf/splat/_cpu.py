@@ -106,7 +106,11 @@ def available() -> bool:
 
 
 class _Rasterize(torch.autograd.Function):
-    """Forward and backward both in C++; the anchor input receives dL/d(means2d)."""
+    """Forward and backward both in C++; the anchor input receives dL/d(means2d).
+
+    Images come out planar (color [3, H, W], channels [C, H, W], normal [3, H, W]); `rasterize` permutes them to
+    [H, W, C] views, so a loss that works channel-first (SSIM) reads them without a copy.
+    """
 
     @staticmethod
     def forward(ctx, means, quats, scales, opacities, colors, channels, anchor, background, camera, sh_degree):
@@ -157,11 +161,11 @@ def rasterize(
     with torch.no_grad():
         anchor.copy_(means2d)
     return RenderOutput(
-        color=color,
-        channels=chan if given_channels else None,
+        color=color.permute(1, 2, 0),
+        channels=chan.permute(1, 2, 0) if given_channels else None,
         alpha=alpha,
         depth=depth,
-        normal=normal,
+        normal=normal.permute(1, 2, 0),
         plane_distance=plane,
         means2d=anchor,
         radii=radii,

@@ -526,6 +526,22 @@ inline int floor_div_clamped(S v, int lo, int hi) {
   return static_cast<int>(f);
 }
 
+// The first n lanes of one tile row from/to memory (n < 16 at the image's right edge); other lanes are kept.
+template <typename S>
+inline void store_row(S* dst, const VF<S>& v, int n) {
+  if (n == TILE)
+    std::memcpy(dst, &v, sizeof(v));
+  else
+    std::memcpy(dst, &v, sizeof(S) * n);
+}
+template <typename S>
+inline void load_row(VF<S>& v, const S* src, int n) {
+  if (n == TILE)
+    std::memcpy(&v, src, sizeof(v));
+  else
+    std::memcpy(&v, src, sizeof(S) * n);
+}
+
 // Per-row lists of one tile: for each of its 16 rows, the positions (in the tile's depth-ordered list) of the
 // Gaussians whose alpha >= 1/255 ellipse meets that row's pixel centres, in depth order.
 class RowLists {
@@ -706,11 +722,13 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   });
   timer.lap("bin");
 
-  auto color_t = torch::empty({H, W, 3}, fopt);
-  auto chan_t = torch::empty({H, W, C}, fopt);
+  // Images are planar ([channels, H, W]): a tile row of one channel is one vector store.
+  const int64_t HW = static_cast<int64_t>(H) * W;
+  auto color_t = torch::empty({3, H, W}, fopt);
+  auto chan_t = torch::empty({C, H, W}, fopt);
   auto alpha_t = torch::empty({H, W}, fopt);
   auto depth_t = torch::empty({H, W}, fopt);
-  auto normal_t = torch::empty({H, W, 3}, fopt);
+  auto normal_t = torch::empty({3, H, W}, fopt);
   auto plane_t = torch::empty({H, W}, fopt);
   auto tfinal_t = torch::empty({H, W}, fopt);
   auto last_t = torch::empty({H, W}, iopt);
@@ -772,18 +790,15 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
           last = ok ? Mk{} + (pos + 1) : last;
         }
         blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
-        for (int l = 0; l < tw; ++l) {
-          const int64_t o = static_cast<int64_t>(y0 + r) * W + (x0 + l);
-          const S Tp = T[l];
-          tfinal[o] = Tp;
-          lastp[o] = static_cast<int32_t>(last[l]);
-          alpha[o] = S(1) - Tp;
-          for (int ch = 0; ch < 3; ++ch) color[3 * o + ch] = acc[ch][l] + Tp * bg[ch];
-          for (int ch = 0; ch < C; ++ch) chan[C * o + ch] = acc[3 + ch][l];
-          depth[o] = acc[3 + C][l];
-          for (int r3 = 0; r3 < 3; ++r3) normal[3 * o + r3] = acc[4 + C + r3][l];
-          plane[o] = acc[7 + C][l];
-        }
+        const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
+        for (int l = 0; l < tw; ++l) lastp[o + l] = static_cast<int32_t>(last[l]);
+        store_row(tfinal + o, T, tw);
+        store_row(alpha + o, S(1) - T, tw);
+        for (int ch = 0; ch < 3; ++ch) store_row(color + ch * HW + o, acc[ch] + T * bg[ch], tw);
+        for (int ch = 0; ch < C; ++ch) store_row(chan + ch * HW + o, acc[3 + ch], tw);
+        store_row(depth + o, acc[3 + C], tw);
+        for (int r3 = 0; r3 < 3; ++r3) store_row(normal + r3 * HW + o, acc[4 + C + r3], tw);
+        store_row(plane + o, acc[7 + C], tw);
       }
     }
   });
@@ -934,11 +949,12 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   const int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
   const S* tfinal = tfinal_t.data_ptr<S>();
   const int32_t* lastp = last_t.data_ptr<int32_t>();
-  // Upstream gradients (undefined = zero): color [H,W,3], channels [H,W,C], alpha, depth, normal [H,W,3], plane.
+  // Upstream gradients (undefined = zero), planar: color [3,H,W], channels [C,H,W], alpha, depth, normal [3,H,W], plane.
   auto ptr = [](const torch::Tensor& t) -> const S* { return t.defined() ? t.data_ptr<S>() : nullptr; };
   const S *g_color = ptr(grads_in[0]), *g_chan = ptr(grads_in[1]), *g_alpha = ptr(grads_in[2]);
   const S *g_depth = ptr(grads_in[3]), *g_normal = ptr(grads_in[4]), *g_plane = ptr(grads_in[5]);
   const S bg[3] = {P.background[0], P.background[1], P.background[2]};
+  const int64_t HW = static_cast<int64_t>(H) * W;  // the images are planar [channels, H, W]
 
   ws.grads.resize(static_cast<size_t>(nthreads) * N * G);
   ws.seen.resize(static_cast<size_t>(nthreads) * N);
@@ -972,29 +988,32 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
       int max_last = 0;
       for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
       for (int r = 0; r < TILE; ++r) {
+        // Lanes outside the image stay inert: T = 1, last = 0 (no Gaussian counts), zero upstream gradient.
         row_last[r] = 0;
-        for (int l = 0; l < TILE; ++l) {
-          auto gp = [&](int ch) -> S& { return gpix[ch * TILE + r][l]; };
-          if (r < th && l < tw) {
-            const int64_t o = static_cast<int64_t>(y0 + r) * W + (x0 + l);
-            T[r][l] = tfinal[o];
-            last[r][l] = lastp[o];
-            S gbg = g_alpha ? -g_alpha[o] : S(0);
-            for (int ch = 0; ch < 3; ++ch) {
-              gp(ch) = g_color ? g_color[3 * o + ch] : S(0);
-              gbg += gp(ch) * bg[ch];
-            }
-            Racc[r][l] = tfinal[o] * gbg;
-            for (int ch = 0; ch < C; ++ch) gp(3 + ch) = g_chan ? g_chan[C * o + ch] : S(0);
-            gp(3 + C) = g_depth ? g_depth[o] : S(0);
-            for (int r3 = 0; r3 < 3; ++r3) gp(4 + C + r3) = g_normal ? g_normal[3 * o + r3] : S(0);
-            gp(7 + C) = g_plane ? g_plane[o] : S(0);
-            row_last[r] = std::max(row_last[r], lastp[o]);
-          } else {
-            T[r][l] = S(1), last[r][l] = 0, Racc[r][l] = S(0);
-            for (int ch = 0; ch < F; ++ch) gp(ch) = S(0);
-          }
+        T[r] = V{} + S(1);
+        last[r] = Mk{} + 0;
+        Racc[r] = V{} + S(0);
+        V* gp = gpix.data() + r;
+        for (int ch = 0; ch < F; ++ch) gp[ch * TILE] = V{} + S(0);
+        if (r >= th) continue;
+        const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
+        for (int l = 0; l < tw; ++l) {
+          last[r][l] = lastp[o + l];
+          row_last[r] = std::max(row_last[r], lastp[o + l]);
         }
+        load_row(T[r], tfinal + o, tw);
+        if (g_color)
+          for (int ch = 0; ch < 3; ++ch) load_row(gp[ch * TILE], g_color + ch * HW + o, tw);
+        if (g_chan)
+          for (int ch = 0; ch < C; ++ch) load_row(gp[(3 + ch) * TILE], g_chan + ch * HW + o, tw);
+        if (g_depth) load_row(gp[(3 + C) * TILE], g_depth + o, tw);
+        if (g_normal)
+          for (int r3 = 0; r3 < 3; ++r3) load_row(gp[(4 + C + r3) * TILE], g_normal + r3 * HW + o, tw);
+        if (g_plane) load_row(gp[(7 + C) * TILE], g_plane + o, tw);
+        V gbg = V{} + S(0);  // d/d(final T): background colour and alpha = 1 - T
+        if (g_alpha) load_row(gbg, g_alpha + o, tw), gbg = -gbg;
+        for (int ch = 0; ch < 3; ++ch) gbg += gp[ch * TILE] * bg[ch];
+        Racc[r] = T[r] * gbg;
         max_last = std::max(max_last, row_last[r]);
       }
       const int begin = offsets[tIdx];
