@@ -809,12 +809,13 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
 }
 
 // Backward of the projection for one Gaussian: from d(screen-space record, features) to the 3D parameters.
+// Writes every gradient of Gaussian i and returns true, or writes nothing and returns false if it is culled.
 template <typename S>
-inline void project_one_backward(const Params<S>& P, const Camera<S>& cam, int64_t i, const S* gg, const S* gf,
+inline bool project_one_backward(const Params<S>& P, const Camera<S>& cam, int64_t i, const S* gg, const S* gf,
                                  S* dmeans, S* dquats, S* dscales, S* dopac, S* dcolors, S* dchannels) {
   ProjOne<S> o;
   project_one(P, cam, i, o);
-  if (!o.live) return;
+  if (!o.live) return false;
   const int C = P.C;
   const S* R = cam.R;
   S dmc[3] = {0, 0, 0};
@@ -829,6 +830,7 @@ inline void project_one_backward(const Params<S>& P, const Camera<S>& cam, int64
     S* dco = dcolors + static_cast<int64_t>(P.K) * 3 * i;
     for (int k = 0; k < nb; ++k)
       for (int ch = 0; ch < 3; ++ch) dco[3 * k + ch] = o.basis[k] * drgb[ch];
+    std::fill(dco + 3 * nb, dco + 3 * P.K, S(0));  // coefficients above the active degree
     if (P.sh_degree > 0) {
       S db[48], basis[16];
       sh_basis(P.sh_degree, o.dir, basis, db);
@@ -928,6 +930,7 @@ inline void project_one_backward(const Params<S>& P, const Camera<S>& cam, int64
   // mc = R_view m + t
   S* dmw = dmeans + 3 * i;
   for (int r = 0; r < 3; ++r) dmw[r] = R[r] * dmc[0] + R[3 + r] * dmc[1] + R[6 + r] * dmc[2] + dm[r];
+  return true;
 }
 
 template <typename S>
@@ -1095,7 +1098,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   });
   timer.lap("raster");
 
-  // Zeroed chunk by chunk below, while the chunk is being worked on (one pass over the memory, in cache).
+  // Written once each below: the gradients of a Gaussian, or zeros where it has none.
   const int KC = P.sh_degree >= 0 ? 3 * P.K : 3;
   auto dmeans_t = torch::empty({N, 3}, fopt);
   auto dquats_t = torch::empty({N, 4}, fopt);
@@ -1108,10 +1111,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   S *dopac = dopac_t.data_ptr<S>(), *dcolors = dcolors_t.data_ptr<S>(), *dchan = dchan_t.data_ptr<S>();
   S* dmeans2d = dmeans2d_t.data_ptr<S>();
   parallel_chunks(nthreads, N, 1024, [&](int64_t i0, int64_t i1) {
-    const int64_t n = i1 - i0;
-    auto zero = [&](S* p, int width) { std::memset(p + i0 * width, 0, sizeof(S) * n * width); };
-    zero(dmeans, 3), zero(dquats, 4), zero(dscales, 3), zero(dopac, 1), zero(dcolors, KC), zero(dchan, C);
-    zero(dmeans2d, 2);
+    auto zero = [](S* p, int64_t i, int width) { std::memset(p + i * width, 0, sizeof(S) * width); };
     std::vector<S> sum(G);
     for (int64_t i = i0; i < i1; ++i) {
       std::fill(sum.begin(), sum.end(), S(0));
@@ -1121,10 +1121,14 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
 #pragma GCC ivdep
         for (int q = 0; q < G; ++q) sum[q] += src[q];
       }
-      if (all_zero(sum.data(), G)) continue;
       dmeans2d[2 * i] = sum[0];
       dmeans2d[2 * i + 1] = sum[1];
-      project_one_backward(P, cam, i, sum.data(), sum.data() + GRAD_GEOM, dmeans, dquats, dscales, dopac, dcolors, dchan);
+      if (all_zero(sum.data(), G) ||
+          !project_one_backward(P, cam, i, sum.data(), sum.data() + GRAD_GEOM, dmeans, dquats, dscales, dopac,
+                                dcolors, dchan)) {
+        zero(dmeans, i, 3), zero(dquats, i, 4), zero(dscales, i, 3), zero(dopac, i, 1), zero(dcolors, i, KC);
+        zero(dchan, i, C);
+      }
     }
   });
   timer.lap("project");
