@@ -1,9 +1,10 @@
 """The compiled CPU backend: `csrc/rasterize.cpp`, JIT-built with torch.utils.cpp_extension on first use.
 
+The same build serves the other kernels in csrc/ (`extension("ssim.cpp")`: the fused SSIM of losses.py).
 The build is cached under $LANGSURF_CACHE (default ~/.cache/langsurf)/torch_extensions, keyed by the source,
 the flags, torch's version and this CPU (it is built with -march=native where the compiler accepts it). If no
 C++ compiler works, `available()` is False, a warning says why once, and `rasterize(backend="auto")` falls back
-to the PyTorch reference.
+to the PyTorch reference (and `losses.ssim` to its PyTorch version).
 """
 
 from __future__ import annotations
@@ -21,10 +22,17 @@ from torch import Tensor
 from langsurf.errors import LangsurfError
 from langsurf.splat.rasterize import RenderCamera, RenderOutput
 
-_SOURCE = Path(__file__).parent / "csrc" / "rasterize.cpp"
+_CSRC = Path(__file__).parent / "csrc"
 _BASE_FLAGS = ["-O3", "-pthread", "-fno-math-errno", "-Wno-psabi", "-DNDEBUG"]
-_module: ModuleType | None = None
-_error: str | None = None
+# Kernels in csrc/: module name (before the machine key), what a failed build is called, the user's way out, and
+# what happens meanwhile.
+_KERNELS = {
+    "rasterize.cpp": ("langsurf_raster", "the cpu rasterizer", " or use --backend torch", "the PyTorch reference rasterizer"),
+    "ssim.cpp": ("langsurf_ssim", "the fused cpu SSIM", "", "the PyTorch SSIM"),
+}
+_modules: dict[str, ModuleType] = {}  # by source file
+_errors: dict[str, str] = {}  # by source file: why it could not be built
+_warned: set[str] = set()
 
 
 def _cache_dir() -> Path:
@@ -60,16 +68,16 @@ def _native_flags() -> list[str]:
     return ["-march=native"] if probe.returncode == 0 else []
 
 
-def _build() -> ModuleType:
+def _build(source: str) -> ModuleType:
     from torch.utils import cpp_extension
 
     arch = _native_flags()
-    name = f"langsurf_raster_{_machine_key()}"
+    name = f"{_KERNELS[source][0]}_{_machine_key()}"
     build_dir = _cache_dir() / name
     build_dir.mkdir(parents=True, exist_ok=True)
     return cpp_extension.load(
         name=name,
-        sources=[str(_SOURCE)],
+        sources=[str(_CSRC / source)],
         extra_cflags=_BASE_FLAGS + arch,
         extra_ldflags=["-pthread"],
         build_directory=str(build_dir),
@@ -77,31 +85,30 @@ def _build() -> ModuleType:
     )
 
 
-def extension() -> ModuleType:
-    """The compiled kernel module (built on the first call); LangsurfError if it cannot be built."""
-    global _module, _error
-    if _module is None and _error is None:
+def extension(source: str = "rasterize.cpp") -> ModuleType:
+    """The compiled kernel module of csrc/<source> (built on the first call); LangsurfError if it cannot be built."""
+    if source not in _modules and source not in _errors:
         try:
-            _module = _build()
+            _modules[source] = _build(source)
         except Exception as exc:  # no compiler / failed build surface as several exception types
-            _error = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-    if _module is None:
+            _errors[source] = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+    if source not in _modules:
         raise LangsurfError(
-            f"the cpu rasterizer could not be built ({_error}): install a C++ compiler (g++) "
-            "or use --backend torch"
+            f"{_KERNELS[source][1]} could not be built ({_errors[source]}): install a C++ compiler (g++)"
+            + _KERNELS[source][2]
         )
-    return _module
+    return _modules[source]
 
 
-def available() -> bool:
+def available(source: str = "rasterize.cpp") -> bool:
     """True when the C++ kernel builds and loads here (warns once, with the reason, when it does not)."""
     try:
-        extension()
+        extension(source)
         return True
     except LangsurfError as exc:
-        if not getattr(available, "_warned", False):
-            warnings.warn(f"{exc}; falling back to the PyTorch reference rasterizer", stacklevel=2)
-            available._warned = True  # type: ignore[attr-defined]
+        if source not in _warned:
+            warnings.warn(f"{exc}; falling back to {_KERNELS[source][3]}", stacklevel=2)
+            _warned.add(source)
         return False
 
 
