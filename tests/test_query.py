@@ -114,11 +114,13 @@ def test_bad_input(scene: Path, tmp_path: Path) -> None:
 
     fails("--text is empty", text="  ")
     fails("nope.h5: not found; run `langsurf extract-hcam", hcam=tmp_path / "nope.h5")
-    # an hcam.h5 of other images: a copy of the scene with one image changed
+    # a copy of the scene with one image changed: scene.h5 is refused first, then (after colmap) hcam.h5
     other = tmp_path / "other"
     shutil.copytree(scene, other, ignore=shutil.ignore_patterns("gt"))
     img = cv2.imread(str(other / "images" / "view_001.png"))
     cv2.imwrite(str(other / "images" / "view_001.png"), 255 - img)
+    fails("images/view_001.png is not what this scene.h5 was made from.*rerun `langsurf colmap", scene=other / "scene.h5", hcam=other / "hcam.h5")
+    run_colmap(other, ColmapConfig(source="colmap"))  # scene.h5 now matches the images; hcam.h5 still does not
     fails("other images.*changed view_001.png.*extract-hcam --force", scene=other / "scene.h5", hcam=other / "hcam.h5")
     # an encoder backend that cannot be loaded here
     shutil.copy(scene / "hcam.h5", tmp_path / "onnx.h5")

@@ -79,3 +79,33 @@ def test_missing_dataset_is_rejected(tmp_path: Path) -> None:
         del f["images/R"]
     with pytest.raises(LangsurfError, match="corrupt"):
         scene_format.read(path)
+
+
+def test_image_digests_are_optional_and_checked(tmp_path: Path) -> None:
+    import h5py
+
+    s = make_scene(n=3)
+    s.images[0].sha256, s.images[1].sha256 = "a" * 64, "b" * 64  # image 2: unknown
+    path = tmp_path / "scene.h5"
+    scene_format.write(path, s)
+    r = scene_format.read(path)
+    assert [i.sha256 for i in r.images] == ["a" * 64, "b" * 64, None]
+    scene_format.check_image_digests(r, path, {"img_0.png": "a" * 64, "img_2.png": "c" * 64})  # unknown: not checked
+    with pytest.raises(LangsurfError, match=r"image images/img_1.png is not what this scene.h5 was made from.*rerun `langsurf colmap"):
+        scene_format.check_image_digests(r, path, {"img_0.png": "a" * 64, "img_1.png": "c" * 64})
+    # A file from before digests (no images/sha256) reads as before and is never checked.
+    with h5py.File(path, "a") as f:
+        del f["images/sha256"]
+    old = scene_format.read(path)
+    assert all(i.sha256 is None for i in old.images)
+    scene_format.check_image_digests(old, path, {"img_0.png": "c" * 64})
+    # Without any known digest the writer adds no dataset; a digest list of the wrong length is corrupt.
+    scene_format.write(path, make_scene(n=3))
+    with h5py.File(path, "a") as f:
+        assert "sha256" not in f["images"]
+        f["images/sha256"] = np.array(["a" * 64], dtype=h5py.string_dtype())
+    with pytest.raises(LangsurfError, match="corrupt.*1 image digests for 3 images"):
+        scene_format.read(path)
+    s.images[2].sha256 = "not hex"
+    with pytest.raises(LangsurfError, match="img_2.png digest is not a hex sha256"):
+        scene_format.write(path, s)

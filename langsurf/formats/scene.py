@@ -7,12 +7,16 @@ Conventions
 - Image names are paths relative to `image_dir`, which is relative to the folder holding `scene.h5`.
 - Normalisation: x_normalised = (x_world - center) * scale maps the scene into about the unit sphere.
   Artifacts written for the user stay in world units; the normalisation is for internal thresholds.
+- Image digests: `images/sha256` records each image file's content (the file scene.h5 points to), so that
+  later stages can tell photos replaced after `langsurf colmap` (`check_image_digests`). It is optional:
+  files written before it existed, or scenes written without digests, load as before and are not checked.
 
 HDF5 layout (FORMAT_VERSION 1)
     attrs     format="langsurf.scene", format_version, image_dir, tool_version, created, inputs, options
     cameras/  model [K] str, size [K, 2] int32 (width, height), intrinsics [K, 4] f64 (fx, fy, cx, cy),
               distortion [K, 5] f64
-    images/   name [N] str, camera [N] int32 (index into cameras), R [N, 3, 3] f64, t [N, 3] f64
+    images/   name [N] str, camera [N] int32 (index into cameras), R [N, 3, 3] f64, t [N, 3] f64,
+              sha256 [N] str (optional: hex sha256 of each image file, "" where unknown)
     points/   xyz [P, 3] f64, rgb [P, 3] uint8, error [P] f32 (reprojection error in px, NaN if unknown)
     normalization/  attrs center [3] f64, scale f64
 """
@@ -20,6 +24,8 @@ HDF5 layout (FORMAT_VERSION 1)
 from __future__ import annotations
 
 import os
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,6 +64,7 @@ class PosedImage:
     camera: int  # index into Scene.cameras
     R: np.ndarray  # [3, 3] world-to-camera rotation
     t: np.ndarray  # [3] world-to-camera translation
+    sha256: str | None = None  # hex digest of the image file scene.h5 was made from; None if unknown
 
     @property
     def center(self) -> np.ndarray:
@@ -108,6 +115,8 @@ class Scene:
                 raise LangsurfError(f"{source}: image {img.name} pose has wrong shapes")
             if not (np.all(np.isfinite(img.R)) and np.all(np.isfinite(img.t))):
                 raise LangsurfError(f"{source}: image {img.name} pose is not finite")
+            if img.sha256 is not None and not re.fullmatch("[0-9a-f]{64}", img.sha256):
+                raise LangsurfError(f"{source}: image {img.name} digest is not a hex sha256")
             if abs(np.linalg.det(img.R) - 1.0) > 1e-3:
                 raise LangsurfError(f"{source}: image {img.name} rotation is not a rotation (det {np.linalg.det(img.R):.4f})")
         p = len(self.points_xyz)
@@ -147,6 +156,8 @@ def write(path: str | os.PathLike, scene: Scene, inputs: dict[str, str] | None =
         g["camera"] = np.array([i.camera for i in scene.images], dtype=np.int32)
         g["R"] = np.array([i.R for i in scene.images], dtype=np.float64)
         g["t"] = np.array([i.t for i in scene.images], dtype=np.float64)
+        if any(i.sha256 for i in scene.images):
+            g["sha256"] = np.array([i.sha256 or "" for i in scene.images], dtype=str_dtype)
         g = f.create_group("points")
         g["xyz"] = np.asarray(scene.points_xyz, dtype=np.float64).reshape(-1, 3)
         g["rgb"] = np.asarray(scene.points_rgb, dtype=np.uint8).reshape(-1, 3)
@@ -159,16 +170,19 @@ def read(path: str | os.PathLike) -> Scene:
     """Read and validate a scene.h5; every problem is a LangsurfError naming the file."""
     with open_h5(path, KIND, (FORMAT_VERSION,)) as f:
         cams = f["cameras"]
-        models = [m.decode() if isinstance(m, bytes) else str(m) for m in cams["model"][()]]
+        models = [_str(m) for m in cams["model"][()]]
         size, intr, dist = cams["size"][()], cams["intrinsics"][()], cams["distortion"][()]
         cameras = [
             Camera(models[k], int(size[k, 0]), int(size[k, 1]), *map(float, intr[k]), distortion=dist[k].copy())
             for k in range(len(models))
         ]
         imgs = f["images"]
-        names = [n.decode() if isinstance(n, bytes) else str(n) for n in imgs["name"][()]]
+        names = [_str(n) for n in imgs["name"][()]]
         cam_idx, R, t = imgs["camera"][()], imgs["R"][()], imgs["t"][()]
-        images = [PosedImage(names[i], int(cam_idx[i]), R[i].copy(), t[i].copy()) for i in range(len(names))]
+        digests = [_str(d) or None for d in imgs["sha256"][()]] if "sha256" in imgs else [None] * len(names)
+        if len(digests) != len(names):
+            raise ValueError(f"{len(digests)} image digests for {len(names)} images")
+        images = [PosedImage(names[i], int(cam_idx[i]), R[i].copy(), t[i].copy(), digests[i]) for i in range(len(names))]
         pts = f["points"]
         norm = f["normalization"].attrs
         scene = Scene(
@@ -189,3 +203,23 @@ def read(path: str | os.PathLike) -> Scene:
         )
     scene.validate(str(path))
     return scene
+
+
+def check_image_digests(scene: Scene, scene_path: str | os.PathLike, digests: Mapping[str, str]) -> None:
+    """Raise LangsurfError if an image file's content (`digests`: name -> sha256) differs from what scene.h5 recorded.
+
+    Images without a recorded digest (older files) or absent from `digests` are not checked.
+    """
+    changed = [img.name for img in scene.images if img.sha256 and img.name in digests and digests[img.name] != img.sha256]
+    if changed:
+        shown = ", ".join((Path(scene.image_dir) / n).as_posix() for n in changed[:3])
+        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+        what = f"image {shown} is" if len(changed) == 1 else f"images {shown}{more} are"
+        raise LangsurfError(
+            f"{scene_path}: {what} not what this scene.h5 was made from (the content changed since "
+            f"`langsurf colmap`); rerun `langsurf colmap {Path(scene_path).parent}`"
+        )
+
+
+def _str(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)

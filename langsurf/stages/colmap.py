@@ -9,7 +9,8 @@ Sources (chosen by `ColmapConfig.source`, or detected in this order):
   incremental (or global) mapping, the largest model kept, written as COLMAP binary to DATA/sparse/0.
 
 Every result is undistorted to pinhole cameras: the images then live in DATA/undistorted/images (scene.h5's
-image_dir points there) unless the source is pinhole already. Imported scenes without sparse points get them
+image_dir points there) unless the source is pinhole already; scene.h5 records the digest of each image it
+points to, so later stages notice a photo replaced since. Imported scenes without sparse points get them
 by triangulating SIFT matches with the known poses. The work happens in a temporary folder inside DATA whose
 results are moved in at the end, so a failure leaves DATA as it was.
 """
@@ -34,7 +35,7 @@ import pycolmap
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
-from langsurf.formats.common import read_json_attr
+from langsurf.formats.common import file_digest, read_json_attr
 from langsurf.formats.scene import Scene
 from langsurf.importers import ImportedScene, colmap_model, digest_files, is_image, strecha, transforms_json
 from langsurf.progress import Progress, no_progress
@@ -181,7 +182,10 @@ def _photos(data_dir: Path, required: bool = True) -> list[Path]:
 
 
 def _up_to_date(scene_path: Path, inputs: dict[str, str], options: dict[str, object]) -> Scene | None:
-    """The existing scene if it was made from the same inputs with the same options and its images exist."""
+    """The existing scene if it was made from the same inputs with the same options and its images are unchanged.
+
+    The images it points to can be copies (undistorted/images), so they are checked against their own digests.
+    """
     if not scene_path.is_file():
         return None
     try:
@@ -189,7 +193,13 @@ def _up_to_date(scene_path: Path, inputs: dict[str, str], options: dict[str, obj
     except LangsurfError:
         return None
     same = scene.provenance["inputs"] == inputs and scene.provenance["options"] == options
-    return scene if same and (scene_path.parent / scene.image_dir).is_dir() else None
+    if not same or not (scene_path.parent / scene.image_dir).is_dir():
+        return None
+    for i, im in enumerate(scene.images):
+        path = scene.image_path(scene_path.parent, i)
+        if im.sha256 and not (path.is_file() and file_digest(path) == im.sha256):
+            return None
+    return scene
 
 
 def _read_sizes(paths: list[Path], progress: Progress) -> dict[Path, tuple[int, int]]:
@@ -389,12 +399,16 @@ def _triangulate(imported: ImportedScene, config: ColmapConfig, work: Path, prog
 
 
 def _scene(imported: ImportedScene, data_dir: Path, work: Path) -> Scene:
-    """The scene.h5 contents; an image folder inside the workspace is named by where it will be in DATA."""
+    """The scene.h5 contents; an image folder inside the workspace is named by where it will be in DATA.
+
+    Each image gets the digest of the file scene.h5 will point to (moving the workspace in keeps the bytes).
+    """
     image_dir = imported.image_dir
     rel = image_dir.relative_to(work) if image_dir.is_relative_to(work) else Path(os.path.relpath(image_dir, data_dir))
     center, scale = scene_format.normalization_from_cameras(imported.images, imported.points_xyz)
+    images = [dataclasses.replace(im, sha256=file_digest(image_dir / im.name)) for im in imported.images]
     return Scene(
-        imported.cameras, imported.images, imported.points_xyz, imported.points_rgb, imported.points_error,
+        imported.cameras, images, imported.points_xyz, imported.points_rgb, imported.points_error,
         image_dir=rel.as_posix(), center=center, scale=scale,
     )
 

@@ -84,6 +84,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
         if not path.is_file():
             raise LangsurfError(f"{path}: image listed in {scene_path} not found")
     digests = [file_digest(p) for p in paths]
+    scene_format.check_image_digests(scene, scene_path, {img.name: d for img, d in zip(scene.images, digests)})
     out = data / hcam_format.FILENAME
     parts = data / PARTS_DIR
     if config.force:

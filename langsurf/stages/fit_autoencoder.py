@@ -71,6 +71,7 @@ def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Prog
         if not path.is_file():
             raise LangsurfError(f"{path}: image listed in {scene_path} not found")
         digests[img.name] = file_digest(path)
+    scene_format.check_image_digests(scene, scene_path, digests)
     hcam_format.check_images(hcam, digests, hcam_path)
 
     features = np.concatenate([img.features[level] for img in hcam.images for level in LEVELS])  # [N, D]

@@ -115,6 +115,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         if not image_path.is_file():
             raise LangsurfError(f"{image_path}: image listed in {paths.scene} not found")
         digests[img.name] = file_digest(image_path)
+    scene_format.check_image_digests(scene, paths.scene, digests)
     hcam_format.check_images(hcam, digests, paths.hcam)
     try:
         encoder = make_encoder(hcam.encoder)

@@ -148,7 +148,8 @@ def downscale_for(width: int, height: int, requested: int | None) -> int:
 def load_views(scene_path: Path, scene: scene_format.Scene, downscale: int) -> tuple[list[View], dict[str, str]]:
     """Every image of `scene`, checked against its camera and downscaled; also {name: sha256} of the files.
 
-    Missing images or images whose size differs from their camera's are a LangsurfError.
+    Missing images, images whose size differs from their camera's and images whose content differs from the
+    digest scene.h5 recorded are a LangsurfError.
     """
     views, digests = [], {}
     root = scene_path.parent
@@ -180,6 +181,7 @@ def load_views(scene_path: Path, scene: scene_format.Scene, downscale: int) -> t
         near = 0.01 / scene.scale  # 1% of the normalised radius, in world units
         views.append(View(img.name, RenderCamera(viewmat, K, w, h, near=near), rgb))
         digests[img.name] = file_digest(path)
+    scene_format.check_image_digests(scene, scene_path, digests)
     return views, digests
 
 
