@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 
@@ -112,10 +113,30 @@ def test_corrupt_or_truncated_scene_h5_is_rejected_on_reading(tmp_path, monkeypa
     path.write_bytes(b"\0" * len(data))
     with pytest.raises(LangsurfError, match="not a readable HDF5"):
         scene_format.read(path)
-    # langsurf colmap itself treats a damaged scene.h5 as its output and writes it again.
-    code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+
+
+def test_damaged_scene_h5_is_replaced_only_with_force(tmp_path, monkeypatch, capsys) -> None:
+    write_strecha(tmp_path, np.random.default_rng(6), 3)
+    path = tmp_path / "scene.h5"
+    path.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    junk = path.read_bytes()
+    expect_bad_input(
+        monkeypatch, capsys, tmp_path,
+        "scene.h5: existing file is not a valid scene.h5 (not a readable HDF5 file (OSError)); pass --force to replace it",
+    )
+    assert path.read_bytes() == junk
+    code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json", "--force")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written", err
     assert len(scene_format.read(path).images) == 3
+    # A valid scene.h5 of an unknown format version is refused the same way; a valid one is still up to date.
+    code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"].startswith("up to date")
+    with h5py.File(path, "r+") as f:
+        f.attrs["format_version"] = 99
+    expect_bad_input(
+        monkeypatch, capsys, tmp_path,
+        "not a valid scene.h5 (langsurf.scene format version 99 is not supported by this langsurf (supported: 1)); pass --force",
+    )
 
 
 def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch, capsys) -> None:

@@ -12,7 +12,8 @@ Every result is undistorted to pinhole cameras: the images then live in DATA/und
 image_dir points there) unless the source is pinhole already; scene.h5 records the digest of each image it
 points to, so later stages notice a photo replaced since. Imported scenes without sparse points get them
 by triangulating SIFT matches with the known poses. The work happens in a temporary folder inside DATA whose
-results are moved in at the end, so a failure leaves DATA as it was.
+results are moved in at the end, so a failure leaves DATA as it was. An existing DATA/scene.h5 that is not a
+valid scene.h5 (damaged, another artifact, an unknown version) is refused unless `force`.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ class ColmapConfig:
     single_camera: bool | None = None  # one camera for all photos; None: one when all photos share a size
     max_image_size: int = 1024  # SIFT runs on photos downscaled to this longest side (px); COLMAP: 3200
     threads: int = -1  # -1: all cores
-    force: bool = False  # redo even if scene.h5 is up to date
+    force: bool = False  # redo even if scene.h5 is up to date, and replace a scene.h5 that is not valid
 
     def recorded(self, source: str) -> dict[str, object]:
         """The options that decide the result (recorded in scene.h5, compared for up-to-date checks)."""
@@ -91,6 +92,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     if not data_dir.is_dir():
         raise LangsurfError(f"{data_dir}: not a folder")
     scene_path = data_dir / SCENE_FILE
+    existing = None if config.force else _existing_scene(scene_path)
     previous = _previous_source(scene_path)
     source = _detect(data_dir, previous) if config.source == "auto" else config.source
     if source == "photos":
@@ -103,7 +105,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
         pose_files = [p for p in files if not is_image(p)]
     inputs = {"poses": digest_files(pose_files, data_dir), "images": digest_files(image_files, data_dir)}
     options = config.recorded(source)
-    if not config.force and (done := _up_to_date(scene_path, inputs, options)) is not None:
+    if existing is not None and (done := _up_to_date(existing, scene_path, inputs, options)) is not None:
         return ColmapResult(
             scene_path, source, len(image_files), len(done.images), len(done.points_xyz), _nanmean(done.points_error),
             time.perf_counter() - start, up_to_date=True,
@@ -149,6 +151,17 @@ def _check_config(config: ColmapConfig) -> None:
         raise LangsurfError(f"--max-image-size {config.max_image_size} is too small (at least 64 px)")
 
 
+def _existing_scene(scene_path: Path) -> Scene | None:
+    """The scene.h5 already in DATA, or None; one that is there but not valid is refused rather than replaced."""
+    if not scene_path.exists():
+        return None
+    try:
+        return scene_format.read(scene_path)
+    except LangsurfError as e:
+        reason = str(e).removeprefix(f"{scene_path}: ").split("; ")[0]
+        raise LangsurfError(f"{scene_path}: existing file is not a valid scene.h5 ({reason}); pass --force to replace it") from e
+
+
 def _previous_source(scene_path: Path) -> str | None:
     """The source recorded in an existing scene.h5, or None (missing or unreadable: it will be rewritten)."""
     try:
@@ -181,17 +194,11 @@ def _photos(data_dir: Path, required: bool = True) -> list[Path]:
     return found
 
 
-def _up_to_date(scene_path: Path, inputs: dict[str, str], options: dict[str, object]) -> Scene | None:
+def _up_to_date(scene: Scene, scene_path: Path, inputs: dict[str, str], options: dict[str, object]) -> Scene | None:
     """The existing scene if it was made from the same inputs with the same options and its images are unchanged.
 
     The images it points to can be copies (undistorted/images), so they are checked against their own digests.
     """
-    if not scene_path.is_file():
-        return None
-    try:
-        scene = scene_format.read(scene_path)
-    except LangsurfError:
-        return None
     same = scene.provenance["inputs"] == inputs and scene.provenance["options"] == options
     if not same or not (scene_path.parent / scene.image_dir).is_dir():
         return None
