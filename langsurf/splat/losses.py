@@ -40,8 +40,25 @@ def _blur(x: Tensor, g: Tensor) -> Tensor:
     return F.conv2d(x, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, pad), groups=c)
 
 
+# Threads of the fused kernel. One: on this shared 2-core machine a second thread (spawned per call) never paid;
+# under load it was often descheduled and waited for (320x240 forward+backward, median of 200: 2.3 ms on one
+# thread, 12 ms on two; 640x480: 18.7 and 18.5 ms; the best runs equal). bench/ssim.py --fused-threads measures it.
+_FUSED_THREADS = 1
+
+
 def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM of two images [H, W, C] in [0, 1], Gaussian window 11 / sigma 1.5, zero padding (as 3DGS)."""
+    """Mean SSIM of two images [H, W, C] in [0, 1], Gaussian window 11 / sigma 1.5, zero padding (as 3DGS).
+
+    On the CPU this is the fused C++ kernel (`_ssim_cpu`, gradient to `pred` only) where it applies and builds,
+    else the PyTorch version `_ssim_torch`; both give the same numbers to float rounding.
+    """
+    if _fused_applies(pred, target, window):
+        return _ssim_cpu(pred, target, window, sigma)
+    return _ssim_torch(pred, target, window, sigma)
+
+
+def _ssim_torch(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """The PyTorch SSIM (any device and dtype, gradients to both images): the reference of csrc/ssim.cpp."""
     c = pred.shape[-1]
     x = pred.permute(2, 0, 1)[None]
     y = target.permute(2, 0, 1)[None]
@@ -52,6 +69,60 @@ def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> 
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
     return s.mean()
+
+
+def _fused_applies(pred: Tensor, target: Tensor, window: int) -> bool:
+    """CPU float32/float64 images of one shape and dtype, no gradient wanted for target, odd window, kernel built."""
+    if pred.device.type != "cpu" or target.device.type != "cpu" or pred.dim() != 3 or pred.shape != target.shape:
+        return False
+    if pred.dtype not in (torch.float32, torch.float64) or target.dtype != pred.dtype or window % 2 == 0:
+        return False
+    if torch.is_grad_enabled() and target.requires_grad:
+        return False
+    from langsurf.splat import _cpu
+
+    return _cpu.available("ssim.cpp")
+
+
+def _kernel_layout(img: Tensor, planar: bool) -> tuple[Tensor, int]:
+    """[H, W, C] as the kernel's contiguous [P, H, L] and its tap step: planar [C, H, W] (step 1, a view when
+    `img` is a permuted [C, H, W] buffer) or interleaved [1, H, W·C] (step C, a view when `img` is contiguous)."""
+    h, w, c = img.shape
+    if planar:
+        return img.permute(2, 0, 1).contiguous(), 1
+    return img.contiguous().view(1, h, w * c), c
+
+
+class _FusedSSIM(torch.autograd.Function):
+    """csrc/ssim.cpp: the forward stores per-pixel partials, the backward blurs them into dSSIM/dpred."""
+
+    @staticmethod
+    def forward(ctx, pred: Tensor, target: Tensor, taps: Tensor) -> Tensor:
+        from langsurf.splat import _cpu
+
+        # The rasterizer hands out planar images as [H, W, C] views: read them in place, and target likewise.
+        planar = pred.shape[-1] > 1 and not pred.is_contiguous() and pred.permute(2, 0, 1).is_contiguous()
+        x, step = _kernel_layout(pred, planar)
+        y, _ = _kernel_layout(target, planar)
+        mean, partials = _cpu.extension("ssim.cpp").forward(x, y, taps, step, ctx.needs_input_grad[0], _FUSED_THREADS)
+        ctx.save_for_backward(x, y, partials, taps)
+        ctx.layout = (step, planar, pred.shape)
+        return mean
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        from langsurf.splat import _cpu
+
+        x, y, partials, taps = ctx.saved_tensors
+        step, planar, shape = ctx.layout
+        dx = _cpu.extension("ssim.cpp").backward(float(grad), x, y, partials, taps, step, _FUSED_THREADS)
+        return (dx.permute(1, 2, 0) if planar else dx.view(shape)), None, None
+
+
+def _ssim_cpu(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Same inputs and output as `_ssim_torch`, by the fused C++ kernel (CPU, float32/64, no gradient to target)."""
+    return _FusedSSIM.apply(pred, target.detach(), _gaussian_kernel(window, sigma, pred))
 
 
 def psnr(pred: Tensor, target: Tensor) -> float:
