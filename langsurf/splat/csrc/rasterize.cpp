@@ -123,13 +123,6 @@ inline bool any_lane(V m) {
   return any != 0;
 }
 
-template <typename S>
-inline bool all_zero(const S* v, int n) {
-  S m = 0;
-  for (int q = 0; q < n; ++q) m = std::max(m, std::abs(v[q]));
-  return m == S(0);
-}
-
 // Rows [r0, r1) of a tile whose pixel centres (r + 0.5) lie within ey of the Gaussian's centre row cy.
 template <typename S>
 inline void row_range(S cy, S ey, int th, int& r0, int& r1) {
@@ -322,11 +315,113 @@ struct Params {
   int C, K, sh_degree, F;  // F = 3 + C + 5 blended features: rgb, channels, depth, normal (3), plane distance
 };
 
-template <typename S>
-inline void quat_to_rot(const S* q, S* Rq, S& inv_norm) {
-  const S n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
-  inv_norm = S(1) / std::sqrt(n2);
-  const S w = q[0] * inv_norm, x = q[1] * inv_norm, y = q[2] * inv_norm, z = q[3] * inv_norm;
+// The projection and its backward are written once for a number type T: a scalar S (one Gaussian at a time;
+// the double path for gradcheck) or VF<float> (16 Gaussians per call, one per lane). Conditions are masks and
+// selects instead of branches, so every lane runs the same instructions; culled lanes compute garbage that
+// the callers never read.
+template <typename T>
+struct Num {
+  using S = T;
+  using M = bool;
+  static constexpr int L = 1;
+};
+template <>
+struct Num<VF<float>> {
+  using S = float;
+  using M = VM<float>;
+  static constexpr int L = TILE;
+};
+template <typename T>
+using MaskT = typename Num<T>::M;
+
+template <typename T>
+inline T splat(typename Num<T>::S s) {
+  if constexpr (Num<T>::L == 1)
+    return s;
+  else
+    return T{} + s;
+}
+template <typename T, typename M>
+inline T sel(M m, T a, T b) {
+  return m ? a : b;
+}
+inline bool not_(bool m) { return !m; }
+inline VM<float> not_(VM<float> m) { return ~m; }
+template <typename T>
+inline T min_(T a, T b) {  // std::min's semantics: b if b < a, else a
+  return sel(b < a, b, a);
+}
+template <typename T>
+inline T max_(T a, T b) {  // std::max's semantics: b if a < b, else a
+  return sel(a < b, b, a);
+}
+template <typename T, typename Fn>
+inline T per_lane(T x, Fn fn) {
+  if constexpr (Num<T>::L == 1) {
+    return fn(x);
+  } else {
+    T r;
+    for (int l = 0; l < TILE; ++l) r[l] = fn(x[l]);
+    return r;
+  }
+}
+template <typename T>
+inline T sqrt_(T x) {
+  return per_lane(x, [](auto v) { return std::sqrt(v); });
+}
+template <typename T>
+inline T ceil_(T x) {
+  return per_lane(x, [](auto v) { return std::ceil(v); });
+}
+template <typename T>
+inline T log_(T x) {
+  return per_lane(x, [](auto v) { return std::log(v); });
+}
+template <typename T>
+inline auto lane(T x, int l) {
+  if constexpr (Num<T>::L == 1)
+    return x;
+  else
+    return x[l];
+}
+// A mask as one bool per lane (reading lanes out of a mask vector one by one stalls on every read).
+inline void mask_lanes(bool m, bool* out) { out[0] = m; }
+inline void mask_lanes(VM<float> m, bool* out) {
+  int32_t v[TILE];
+  std::memcpy(v, &m, sizeof(v));
+  for (int l = 0; l < TILE; ++l) out[l] = v[l] != 0;
+}
+
+// Lanes l < n of T from base[(i0 + l) * stride + offset]; the other lanes repeat lane 0 (finite values).
+template <typename T>
+inline T gather(const typename Num<T>::S* base, int64_t i0, int n, int64_t stride, int offset) {
+  if constexpr (Num<T>::L == 1) {
+    return base[i0 * stride + offset];
+  } else {
+    const float* p = base + i0 * stride + offset;
+#if defined(__AVX512F__)
+    // One gather instruction; built lane by lane, GCC moves the whole vector through memory per lane.
+    if (stride * (TILE - 1) < (int64_t(1) << 31) / 4) {
+      __m512i idx = _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+                                       _mm512_set1_epi32(static_cast<int>(stride)));
+      const __mmask16 valid = static_cast<__mmask16>((1u << n) - 1);
+      idx = _mm512_maskz_mov_epi32(valid, idx);  // lanes >= n read lane 0
+      return reinterpret_cast<T>(_mm512_i32gather_ps(idx, p, 4));
+    }
+#endif
+    float lanes[TILE];
+    for (int l = 0; l < TILE; ++l) lanes[l] = p[(l < n ? l : 0) * stride];
+    T v;
+    std::memcpy(&v, lanes, sizeof(v));
+    return v;
+  }
+}
+
+template <typename T>
+inline void quat_to_rot(const T* q, T* Rq, T& inv_norm) {
+  const T n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+  inv_norm = 1 / sqrt_(n2);
+  const T w = q[0] * inv_norm, x = q[1] * inv_norm, y = q[2] * inv_norm, z = q[3] * inv_norm;
   Rq[0] = 1 - 2 * (y * y + z * z);
   Rq[1] = 2 * (x * y - w * z);
   Rq[2] = 2 * (x * z + w * y);
@@ -339,23 +434,24 @@ inline void quat_to_rot(const S* q, S* Rq, S& inv_norm) {
 }
 
 // SH basis (degree <= 3) at unit direction d, and optionally its gradient w.r.t. d ([16][3]).
-template <typename S>
-inline void sh_basis(int degree, const S* d, S* b, S* db) {
-  const S x = d[0], y = d[1], z = d[2];
-  b[0] = S(SH_C0);
-  if (db) std::fill(db, db + 48, S(0));
+template <typename T>
+inline void sh_basis(int degree, const T* d, T* b, T* db) {
+  using S = typename Num<T>::S;
+  const T x = d[0], y = d[1], z = d[2];
+  b[0] = splat<T>(S(SH_C0));
+  if (db) std::fill(db, db + 48, splat<T>(S(0)));
   if (degree < 1) return;
   const S c1 = S(SH_C1);
   b[1] = -c1 * y;
   b[2] = c1 * z;
   b[3] = -c1 * x;
   if (db) {
-    db[1 * 3 + 1] = -c1;
-    db[2 * 3 + 2] = c1;
-    db[3 * 3 + 0] = -c1;
+    db[1 * 3 + 1] = splat<T>(-c1);
+    db[2 * 3 + 2] = splat<T>(c1);
+    db[3 * 3 + 0] = splat<T>(-c1);
   }
   if (degree < 2) return;
-  const S xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+  const T xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
   b[4] = S(SH_C2[0]) * xy;
   b[5] = S(SH_C2[1]) * yz;
   b[6] = S(SH_C2[2]) * (2 * zz - xx - yy);
@@ -391,49 +487,73 @@ inline void sh_basis(int degree, const S* d, S* b, S* db) {
   }
 }
 
-// Everything the projection computes for one Gaussian; the backward recomputes it instead of storing it.
-template <typename S>
-struct ProjOne {
-  bool live = false;
-  int radius = 0;
-  S mc[3], Rq[9], inv_qnorm, M[9], cov_c[9], J[6], tx, ty, a, b, c, det;
-  bool clip_x, clip_y;
-  S mean2d[2], conic[3];
-  int axis;
-  S flip, normal[3], nm;  // nm = n . mean_c after the flip (<= 0); plane distance = |nm|
-  S dir[3], dnorm, basis[16], raw[3];
+// The inputs of one Gaussian (or of 16, one per lane).
+template <typename T>
+struct GaussIn {
+  T m[3], q[4], s[3], op;
+  T co[48];  // SH coefficients [(degree + 1)^2][3] (only those the degree uses)
 };
 
-template <typename S>
-inline void project_one(const Params<S>& P, const Camera<S>& cam, int64_t i, ProjOne<S>& o) {
-  const S* m = P.means + 3 * i;
-  const S* R = cam.R;
-  for (int r = 0; r < 3; ++r) o.mc[r] = R[3 * r] * m[0] + R[3 * r + 1] * m[1] + R[3 * r + 2] * m[2] + cam.t[r];
-  const S x = o.mc[0], y = o.mc[1], z = o.mc[2];
-  if (!(z > cam.near && z < cam.far)) return;
+template <typename T>
+inline void gather_inputs(const Params<typename Num<T>::S>& P, int64_t i0, int n, GaussIn<T>& in) {
+  for (int r = 0; r < 3; ++r) in.m[r] = gather<T>(P.means, i0, n, 3, r);
+  for (int r = 0; r < 4; ++r) in.q[r] = gather<T>(P.quats, i0, n, 4, r);
+  for (int r = 0; r < 3; ++r) in.s[r] = gather<T>(P.scales, i0, n, 3, r);
+  in.op = gather<T>(P.opac, i0, n, 1, 0);
+  if (P.sh_degree >= 0) {
+    const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
+    for (int k = 0; k < 3 * nb; ++k) in.co[k] = gather<T>(P.colors, i0, n, static_cast<int64_t>(P.K) * 3, k);
+  }
+}
 
-  quat_to_rot(P.quats + 4 * i, o.Rq, o.inv_qnorm);
-  const S* s = P.scales + 3 * i;
+// Everything the projection computes for one Gaussian (or 16); the backward recomputes it instead of storing it.
+template <typename T>
+struct ProjOne {
+  using M = MaskT<T>;
+  M live;  // in front of the camera (near < z < far), non-degenerate 2D covariance, 3-sigma square on screen
+  T radius;
+  T mc[3], Rq[9], inv_qnorm, M_[9], cov_c[9], J[6], tx, ty, a, b, c, det;
+  M clip_x, clip_y;
+  T mean2d[2], conic[3];
+  M axis[3];  // one-hot: the shortest scale axis (the first on ties, like torch.argmin)
+  T flip, normal[3], nm;  // nm = n . mean_c after the flip (<= 0); plane distance = |nm|
+  T dir[3], dnorm, basis[16], raw[3];
+};
+
+template <typename T>
+inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typename Num<T>::S>& cam,
+                        const GaussIn<T>& in, ProjOne<T>& o) {
+  using S = typename Num<T>::S;
+  using M = MaskT<T>;
+  const S* R = cam.R;
+  const T* m = in.m;
+  for (int r = 0; r < 3; ++r) o.mc[r] = R[3 * r] * m[0] + R[3 * r + 1] * m[1] + R[3 * r + 2] * m[2] + cam.t[r];
+  const T x = o.mc[0], y = o.mc[1], z = o.mc[2];
+  const M in_depth = (z > cam.near) & (z < cam.far);
+
+  quat_to_rot(in.q, o.Rq, o.inv_qnorm);
+  const T* s = in.s;
   // M = R_view @ Rq @ diag(s)
   for (int r = 0; r < 3; ++r)
     for (int col = 0; col < 3; ++col)
-      o.M[3 * r + col] =
+      o.M_[3 * r + col] =
           (R[3 * r] * o.Rq[col] + R[3 * r + 1] * o.Rq[3 + col] + R[3 * r + 2] * o.Rq[6 + col]) * s[col];
   for (int r = 0; r < 3; ++r)
     for (int col = 0; col < 3; ++col)
-      o.cov_c[3 * r + col] =
-          o.M[3 * r] * o.M[3 * col] + o.M[3 * r + 1] * o.M[3 * col + 1] + o.M[3 * r + 2] * o.M[3 * col + 2];
+      o.cov_c[3 * r + col] = o.M_[3 * r] * o.M_[3 * col] + o.M_[3 * r + 1] * o.M_[3 * col + 1] +
+                             o.M_[3 * r + 2] * o.M_[3 * col + 2];
 
-  const S rz = S(1) / z;
-  const S ux = x / z, uy = y / z;
-  o.clip_x = !(ux >= -cam.lim_x_neg && ux <= cam.lim_x_pos);
-  o.clip_y = !(uy >= -cam.lim_y_neg && uy <= cam.lim_y_pos);
-  o.tx = z * std::min(cam.lim_x_pos, std::max(-cam.lim_x_neg, ux));
-  o.ty = z * std::min(cam.lim_y_pos, std::max(-cam.lim_y_neg, uy));
-  o.J[0] = cam.fx * rz, o.J[1] = 0, o.J[2] = -cam.fx * o.tx * rz * rz;
-  o.J[3] = 0, o.J[4] = cam.fy * rz, o.J[5] = -cam.fy * o.ty * rz * rz;
+  const T rz = 1 / z;
+  const T ux = x / z, uy = y / z;
+  o.clip_x = not_((ux >= -cam.lim_x_neg) & (ux <= cam.lim_x_pos));
+  o.clip_y = not_((uy >= -cam.lim_y_neg) & (uy <= cam.lim_y_pos));
+  o.tx = z * min_(splat<T>(cam.lim_x_pos), max_(splat<T>(-cam.lim_x_neg), ux));
+  o.ty = z * min_(splat<T>(cam.lim_y_pos), max_(splat<T>(-cam.lim_y_neg), uy));
+  const T zero = splat<T>(S(0));
+  o.J[0] = cam.fx * rz, o.J[1] = zero, o.J[2] = -cam.fx * o.tx * rz * rz;
+  o.J[3] = zero, o.J[4] = cam.fy * rz, o.J[5] = -cam.fy * o.ty * rz * rz;
   // cov2d = J cov_c J^T (J is 2x3)
-  S JC[6];
+  T JC[6];
   for (int r = 0; r < 2; ++r)
     for (int col = 0; col < 3; ++col)
       JC[3 * r + col] = o.J[3 * r] * o.cov_c[col] + o.J[3 * r + 1] * o.cov_c[3 + col] + o.J[3 * r + 2] * o.cov_c[6 + col];
@@ -441,40 +561,43 @@ inline void project_one(const Params<S>& P, const Camera<S>& cam, int64_t i, Pro
   o.b = JC[0] * o.J[3] + JC[1] * o.J[4] + JC[2] * o.J[5];
   o.c = JC[3] * o.J[3] + JC[4] * o.J[4] + JC[5] * o.J[5] + S(DILATION);
   o.det = o.a * o.c - o.b * o.b;
-  if (!(o.det > 0)) return;
+  const M positive = o.det > 0;
   o.conic[0] = o.c / o.det, o.conic[1] = -o.b / o.det, o.conic[2] = o.a / o.det;
   o.mean2d[0] = cam.fx * x / z + cam.cx;
   o.mean2d[1] = cam.fy * y / z + cam.cy;
 
-  const S mid = S(0.5) * (o.a + o.c);
-  const S lam = mid + std::sqrt(std::max(mid * mid - o.det, S(0.1)));
-  const S rad = std::ceil(S(3) * std::sqrt(lam));
-  const S u = o.mean2d[0], v = o.mean2d[1];
-  if (!(u + rad > 0 && u - rad < S(cam.W) && v + rad > 0 && v - rad < S(cam.H))) return;
-  o.radius = static_cast<int>(rad);
-  o.live = true;
+  const T mid = S(0.5) * (o.a + o.c);
+  const T lam = mid + sqrt_(max_(mid * mid - o.det, splat<T>(S(0.1))));
+  o.radius = ceil_(S(3) * sqrt_(lam));
+  const T u = o.mean2d[0], v = o.mean2d[1];
+  const M on_screen = (u + o.radius > 0) & (u - o.radius < S(cam.W)) & (v + o.radius > 0) & (v - o.radius < S(cam.H));
+  o.live = in_depth & positive & on_screen;
 
-  // Normal: the shortest scale axis (first on ties, like torch.argmin), in camera space, facing the camera.
-  o.axis = (s[1] < s[0]) ? 1 : 0;
-  if (s[2] < s[o.axis]) o.axis = 2;
-  S n[3];
-  for (int r = 0; r < 3; ++r)
-    n[r] = R[3 * r] * o.Rq[o.axis] + R[3 * r + 1] * o.Rq[3 + o.axis] + R[3 * r + 2] * o.Rq[6 + o.axis];
-  o.flip = (n[0] * o.mc[0] + n[1] * o.mc[1] + n[2] * o.mc[2]) > 0 ? S(-1) : S(1);
+  const M first_shorter = s[1] < s[0];
+  const M third = s[2] < sel(first_shorter, s[1], s[0]);
+  o.axis[2] = third;
+  o.axis[1] = first_shorter & not_(third);
+  o.axis[0] = not_(first_shorter) & not_(third);
+  T n[3];
+  for (int r = 0; r < 3; ++r) {
+    T col[3];  // column `axis` of Rq
+    for (int k = 0; k < 3; ++k) col[k] = sel(o.axis[1], o.Rq[3 * k + 1], sel(o.axis[2], o.Rq[3 * k + 2], o.Rq[3 * k]));
+    n[r] = R[3 * r] * col[0] + R[3 * r + 1] * col[1] + R[3 * r + 2] * col[2];
+  }
+  o.flip = sel((n[0] * o.mc[0] + n[1] * o.mc[1] + n[2] * o.mc[2]) > 0, splat<T>(S(-1)), splat<T>(S(1)));
   for (int r = 0; r < 3; ++r) o.normal[r] = n[r] * o.flip;
   o.nm = o.normal[0] * o.mc[0] + o.normal[1] * o.mc[1] + o.normal[2] * o.mc[2];
 
   if (P.sh_degree >= 0) {
-    S d[3];
+    T d[3];
     for (int r = 0; r < 3; ++r) d[r] = m[r] - cam.campos[r];
-    o.dnorm = std::max(std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), S(1e-12));
+    o.dnorm = max_(sqrt_(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), splat<T>(S(1e-12)));
     for (int r = 0; r < 3; ++r) o.dir[r] = d[r] / o.dnorm;
-    sh_basis(P.sh_degree, o.dir, o.basis, static_cast<S*>(nullptr));
+    sh_basis(P.sh_degree, o.dir, o.basis, static_cast<T*>(nullptr));
     const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
-    const S* co = P.colors + static_cast<int64_t>(P.K) * 3 * i;
     for (int ch = 0; ch < 3; ++ch) {
-      S acc = 0;
-      for (int k = 0; k < nb; ++k) acc += o.basis[k] * co[3 * k + ch];
+      T acc = zero;
+      for (int k = 0; k < nb; ++k) acc += o.basis[k] * in.co[3 * k + ch];
       o.raw[ch] = acc + S(0.5);
     }
   }
@@ -639,41 +762,56 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   ws.depth.resize(N);
   std::vector<uint8_t> live(N);
 
-  parallel_chunks(nthreads, N, 1024, [&](int64_t i0, int64_t i1) {
-  for (int64_t i = i0; i < i1; ++i) {
-    ProjOne<S> o;
-    project_one(P, cam, i, o);
-    radii[i] = o.live ? o.radius : 0;
-    means2d[2 * i] = o.live ? o.mean2d[0] : S(0);
-    means2d[2 * i + 1] = o.live ? o.mean2d[1] : S(0);
-    const S op = P.opac[i];
-    live[i] = 0;
-    if (!o.live || !(op >= S(ALPHA_MIN))) continue;
-    S* g = geom + GEOM * i;
-    const S k = S(2) * std::log(std::max(op * S(255), S(1)));
-    g[0] = o.mean2d[0], g[1] = o.mean2d[1], g[2] = o.conic[0], g[3] = o.conic[1], g[4] = o.conic[2];
-    g[5] = op, g[6] = std::sqrt(k * o.c) * S(1.001) + S(0.01), g[7] = k * o.c;
-    // Tile rectangle of the alpha >= 1/255 ellipse's box, with a small margin for rounding.
-    const S ex = std::sqrt(k * o.a) * S(1.001) + S(0.01), ey = std::sqrt(k * o.c) * S(1.001) + S(0.01);
-    int32_t* rc = ws.rect.data() + 4 * i;
-    rc[0] = floor_div_clamped(o.mean2d[0] - ex - S(0.5), 0, cam.tiles_x);
-    rc[1] = floor_div_clamped(o.mean2d[1] - ey - S(0.5), 0, cam.tiles_y);
-    rc[2] = floor_div_clamped(o.mean2d[0] + ex - S(0.5), -1, cam.tiles_x - 1) + 1;
-    rc[3] = floor_div_clamped(o.mean2d[1] + ey - S(0.5), -1, cam.tiles_y - 1) + 1;
-    if (rc[0] >= rc[2] || rc[1] >= rc[3]) continue;
-    live[i] = 1;
-    ws.depth[i] = o.mc[2];
-    S* f = feats + static_cast<int64_t>(F) * i;
-    if (P.sh_degree >= 0) {
-      for (int ch = 0; ch < 3; ++ch) f[ch] = std::max(o.raw[ch], S(0));
-    } else {
-      for (int ch = 0; ch < 3; ++ch) f[ch] = P.colors[3 * i + ch];
+  // Projection: 16 Gaussians per step in float (one per lane), one at a time in double.
+  using T = std::conditional_t<std::is_same_v<S, float>, VF<float>, S>;
+  constexpr int L = Num<T>::L;
+  parallel_chunks(nthreads, N, 1024, [&](int64_t c0, int64_t c1) {
+    for (int64_t i0 = c0; i0 < c1; i0 += L) {
+      const int n = static_cast<int>(std::min<int64_t>(L, c1 - i0));
+      GaussIn<T> in;
+      gather_inputs(P, i0, n, in);
+      ProjOne<T> o;
+      project_one(P, cam, in, o);
+      // alpha >= 1/255 inside the ellipse d^T conic d <= k, k = 2 log(255 opacity); its half-extents (+ margin)
+      const T k = S(2) * log_(max_(in.op * S(255), splat<T>(S(1))));
+      const T ex = sqrt_(k * o.a) * S(1.001) + S(0.01), ey = sqrt_(k * o.c) * S(1.001) + S(0.01);
+      bool live_lane[L];
+      mask_lanes(o.live, live_lane);
+      for (int l = 0; l < n; ++l) {
+        const int64_t i = i0 + l;
+        const bool visible = live_lane[l];
+        const S mx = lane(o.mean2d[0], l), my = lane(o.mean2d[1], l);
+        radii[i] = visible ? static_cast<int32_t>(lane(o.radius, l)) : 0;
+        means2d[2 * i] = visible ? mx : S(0);
+        means2d[2 * i + 1] = visible ? my : S(0);
+        const S op = P.opac[i];
+        live[i] = 0;
+        if (!visible || !(op >= S(ALPHA_MIN))) continue;
+        S* g = geom + GEOM * i;
+        const S exl = lane(ex, l), eyl = lane(ey, l);
+        g[0] = mx, g[1] = my, g[2] = lane(o.conic[0], l), g[3] = lane(o.conic[1], l), g[4] = lane(o.conic[2], l);
+        g[5] = op, g[6] = eyl, g[7] = lane(k, l) * lane(o.c, l);
+        // Tile rectangle of the ellipse's box, with a small margin for rounding.
+        int32_t* rc = ws.rect.data() + 4 * i;
+        rc[0] = floor_div_clamped(mx - exl - S(0.5), 0, cam.tiles_x);
+        rc[1] = floor_div_clamped(my - eyl - S(0.5), 0, cam.tiles_y);
+        rc[2] = floor_div_clamped(mx + exl - S(0.5), -1, cam.tiles_x - 1) + 1;
+        rc[3] = floor_div_clamped(my + eyl - S(0.5), -1, cam.tiles_y - 1) + 1;
+        if (rc[0] >= rc[2] || rc[1] >= rc[3]) continue;
+        live[i] = 1;
+        ws.depth[i] = lane(o.mc[2], l);
+        S* f = feats + static_cast<int64_t>(F) * i;
+        if (P.sh_degree >= 0) {
+          for (int ch = 0; ch < 3; ++ch) f[ch] = std::max(lane(o.raw[ch], l), S(0));
+        } else {
+          for (int ch = 0; ch < 3; ++ch) f[ch] = P.colors[3 * i + ch];
+        }
+        for (int ch = 0; ch < C; ++ch) f[3 + ch] = P.channels[static_cast<int64_t>(C) * i + ch];
+        f[3 + C] = lane(o.mc[2], l);
+        for (int r = 0; r < 3; ++r) f[4 + C + r] = lane(o.normal[r], l);
+        f[7 + C] = std::abs(lane(o.nm, l));
+      }
     }
-    for (int ch = 0; ch < C; ++ch) f[3 + ch] = P.channels[static_cast<int64_t>(C) * i + ch];
-    f[3 + C] = o.mc[2];
-    for (int r = 0; r < 3; ++r) f[4 + C + r] = o.normal[r];
-    f[7 + C] = std::abs(o.nm);
-  }
   });
   timer.lap("project");
 
@@ -808,129 +946,119 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
           geom_t,  feats_t, offsets_t, tile_ids_t, tfinal_t, last_t};
 }
 
-// Backward of the projection for one Gaussian: from d(screen-space record, features) to the 3D parameters.
-// Writes every gradient of Gaussian i and returns true, or writes nothing and returns false if it is culled.
-template <typename S>
-inline bool project_one_backward(const Params<S>& P, const Camera<S>& cam, int64_t i, const S* gg, const S* gf,
-                                 S* dmeans, S* dquats, S* dscales, S* dopac, S* dcolors, S* dchannels) {
-  ProjOne<S> o;
-  project_one(P, cam, i, o);
-  if (!o.live) return false;
-  const int C = P.C;
-  const S* R = cam.R;
-  S dmc[3] = {0, 0, 0};
-  S dm[3] = {0, 0, 0};  // direct d/d(world mean), from the SH direction
-  dopac[i] = gg[5];
+// The gradients of one Gaussian (or 16) w.r.t. its position, rotation, scale and colour coefficients.
+template <typename T>
+struct GaussGrad {
+  T dmean[3], dquat[4], dscale[3], dco[48];  // dco: [(degree + 1)^2][3], or rgb [3] when sh_degree < 0
+};
 
-  // Features: rgb, channels, depth, normal, plane distance.
+// Backward of the projection: from d(screen-space record: mx, my, conic A, B, C) and d(blended features: rgb,
+// depth, normal, plane distance) to the 3D parameters. Opacity and extra channels pass straight through (caller).
+template <typename T>
+inline void project_one_backward(const Params<typename Num<T>::S>& P, const Camera<typename Num<T>::S>& cam,
+                                 const GaussIn<T>& in, const ProjOne<T>& o, const T* gg, const T* grgb, T gdepth,
+                                 const T* gnormal, T gplane, GaussGrad<T>& out) {
+  using S = typename Num<T>::S;
+  const S* R = cam.R;
+  const T zero = splat<T>(S(0));
+  T dmc[3] = {zero, zero, zero};
+  T dm[3] = {zero, zero, zero};  // direct d/d(world mean), from the SH direction
+
   if (P.sh_degree >= 0) {
     const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
-    S drgb[3];
-    for (int ch = 0; ch < 3; ++ch) drgb[ch] = o.raw[ch] >= S(0) ? gf[ch] : S(0);
-    S* dco = dcolors + static_cast<int64_t>(P.K) * 3 * i;
+    T drgb[3];
+    for (int ch = 0; ch < 3; ++ch) drgb[ch] = sel(o.raw[ch] >= 0, grgb[ch], zero);
     for (int k = 0; k < nb; ++k)
-      for (int ch = 0; ch < 3; ++ch) dco[3 * k + ch] = o.basis[k] * drgb[ch];
-    std::fill(dco + 3 * nb, dco + 3 * P.K, S(0));  // coefficients above the active degree
+      for (int ch = 0; ch < 3; ++ch) out.dco[3 * k + ch] = o.basis[k] * drgb[ch];
     if (P.sh_degree > 0) {
-      S db[48], basis[16];
+      T db[48], basis[16];
       sh_basis(P.sh_degree, o.dir, basis, db);
-      const S* co = P.colors + static_cast<int64_t>(P.K) * 3 * i;
-      S ddir[3] = {0, 0, 0};
+      T ddir[3] = {zero, zero, zero};
       for (int k = 1; k < nb; ++k) {
-        const S s = co[3 * k] * drgb[0] + co[3 * k + 1] * drgb[1] + co[3 * k + 2] * drgb[2];
+        const T s = in.co[3 * k] * drgb[0] + in.co[3 * k + 1] * drgb[1] + in.co[3 * k + 2] * drgb[2];
         for (int r = 0; r < 3; ++r) ddir[r] += s * db[3 * k + r];
       }
-      const S dd = o.dir[0] * ddir[0] + o.dir[1] * ddir[1] + o.dir[2] * ddir[2];
+      const T dd = o.dir[0] * ddir[0] + o.dir[1] * ddir[1] + o.dir[2] * ddir[2];
       for (int r = 0; r < 3; ++r) dm[r] = (ddir[r] - o.dir[r] * dd) / o.dnorm;
     }
   } else {
-    for (int ch = 0; ch < 3; ++ch) dcolors[3 * i + ch] = gf[ch];
+    for (int ch = 0; ch < 3; ++ch) out.dco[ch] = grgb[ch];
   }
-  for (int ch = 0; ch < C; ++ch) dchannels[static_cast<int64_t>(C) * i + ch] = gf[3 + ch];
-  dmc[2] += gf[3 + C];
+  dmc[2] += gdepth;
   // plane = |n . mc| (torch's abs: gradient sign(n . mc))
-  const S sgn = o.nm > 0 ? S(1) : (o.nm < 0 ? S(-1) : S(0));
-  const S dplane = gf[7 + C];
-  S dn[3];
+  const T sgn = sel(o.nm > 0, splat<T>(S(1)), sel(o.nm < 0, splat<T>(S(-1)), zero));
+  T dn[3];
   for (int r = 0; r < 3; ++r) {
-    dn[r] = gf[4 + C + r] + dplane * sgn * o.mc[r];
-    dmc[r] += dplane * sgn * o.normal[r];
+    dn[r] = gnormal[r] + gplane * sgn * o.mc[r];
+    dmc[r] += gplane * sgn * o.normal[r];
   }
   // normal = flip * R_view @ Rq[:, axis]
-  S dRq[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-  for (int r = 0; r < 3; ++r)
-    dRq[3 * r + o.axis] = o.flip * (R[r] * dn[0] + R[3 + r] * dn[1] + R[6 + r] * dn[2]);
+  T dRq[9];
+  for (int r = 0; r < 3; ++r) {
+    const T d = o.flip * (R[r] * dn[0] + R[3 + r] * dn[1] + R[6 + r] * dn[2]);
+    for (int col = 0; col < 3; ++col) dRq[3 * r + col] = sel(o.axis[col], d, zero);
+  }
 
   // Screen space: mean2d and conic.
-  const S x = o.mc[0], y = o.mc[1], z = o.mc[2];
-  const S rz = S(1) / z, rz2 = rz * rz, rz3 = rz2 * rz;
+  const T x = o.mc[0], y = o.mc[1], z = o.mc[2];
+  const T rz = 1 / z, rz2 = rz * rz, rz3 = rz2 * rz;
   dmc[0] += cam.fx * rz * gg[0];
   dmc[1] += cam.fy * rz * gg[1];
   dmc[2] += -cam.fx * x * rz2 * gg[0] - cam.fy * y * rz2 * gg[1];
-  const S det2 = o.det * o.det, a = o.a, b = o.b, c = o.c;
-  const S dA = gg[2], dB = gg[3], dC = gg[4];
+  const T det2 = o.det * o.det, a = o.a, b = o.b, c = o.c;
+  const T dA = gg[2], dB = gg[3], dC = gg[4];
   // conic = (c, -b, a) / det, det = a c - b^2
-  const S da = (-c * c * dA + b * c * dB - b * b * dC) / det2;
-  const S db = (2 * b * c * dA - (o.det + 2 * b * b) * dB + 2 * a * b * dC) / det2;
-  const S dc = (-b * b * dA + a * b * dB - a * a * dC) / det2;
+  const T da = (-c * c * dA + b * c * dB - b * b * dC) / det2;
+  const T dbb = (2 * b * c * dA - (o.det + 2 * b * b) * dB + 2 * a * b * dC) / det2;
+  const T dc = (-b * b * dA + a * b * dB - a * a * dC) / det2;
   // cov2d = J cov_c J^T: G2 = [[da, db/2], [db/2, dc]]; d cov_c = J^T G2 J; dJ = 2 G2 J cov_c
-  const S G2[4] = {da, db * S(0.5), db * S(0.5), dc};
-  const S* J = o.J;
-  S dcov[9];
+  const T G2[4] = {da, dbb * S(0.5), dbb * S(0.5), dc};
+  const T* J = o.J;
+  T dcov[9];
   for (int r = 0; r < 3; ++r)
     for (int col = 0; col < 3; ++col)
       dcov[3 * r + col] = J[r] * (G2[0] * J[col] + G2[1] * J[3 + col]) + J[3 + r] * (G2[2] * J[col] + G2[3] * J[3 + col]);
-  S JC[6], dJ[6];
+  T JC[6], dJ[6];
   for (int r = 0; r < 2; ++r)
     for (int col = 0; col < 3; ++col)
       JC[3 * r + col] = J[3 * r] * o.cov_c[col] + J[3 * r + 1] * o.cov_c[3 + col] + J[3 * r + 2] * o.cov_c[6 + col];
   for (int r = 0; r < 2; ++r)
     for (int col = 0; col < 3; ++col) dJ[3 * r + col] = 2 * (G2[2 * r] * JC[col] + G2[2 * r + 1] * JC[3 + col]);
   dmc[2] += -cam.fx * rz2 * dJ[0] - cam.fy * rz2 * dJ[4];
-  if (o.clip_x) {
-    dmc[2] += cam.fx * o.tx * rz3 * dJ[2];
-  } else {
-    dmc[0] += -cam.fx * rz2 * dJ[2];
-    dmc[2] += 2 * cam.fx * o.tx * rz3 * dJ[2];
-  }
-  if (o.clip_y) {
-    dmc[2] += cam.fy * o.ty * rz3 * dJ[5];
-  } else {
-    dmc[1] += -cam.fy * rz2 * dJ[5];
-    dmc[2] += 2 * cam.fy * o.ty * rz3 * dJ[5];
-  }
+  // Where the projected x (y) is clamped to the field of view, tx (ty) does not follow the mean's x (y).
+  dmc[0] += sel(o.clip_x, zero, -cam.fx * rz2 * dJ[2]);
+  dmc[2] += sel(o.clip_x, cam.fx * o.tx * rz3 * dJ[2], 2 * cam.fx * o.tx * rz3 * dJ[2]);
+  dmc[1] += sel(o.clip_y, zero, -cam.fy * rz2 * dJ[5]);
+  dmc[2] += sel(o.clip_y, cam.fy * o.ty * rz3 * dJ[5], 2 * cam.fy * o.ty * rz3 * dJ[5]);
   // cov_c = M M^T, M = R_view Rq S: dM = 2 dcov M; d(Rq S) = R_view^T dM
-  S dM[9];
+  T dM[9];
   for (int r = 0; r < 3; ++r)
     for (int col = 0; col < 3; ++col)
       dM[3 * r + col] =
-          2 * (dcov[3 * r] * o.M[col] + dcov[3 * r + 1] * o.M[3 + col] + dcov[3 * r + 2] * o.M[6 + col]);
-  const S* s = P.scales + 3 * i;
-  S* ds = dscales + 3 * i;
-  ds[0] = ds[1] = ds[2] = 0;
+          2 * (dcov[3 * r] * o.M_[col] + dcov[3 * r + 1] * o.M_[3 + col] + dcov[3 * r + 2] * o.M_[6 + col]);
+  const T* s = in.s;
+  T* ds = out.dscale;
+  ds[0] = ds[1] = ds[2] = zero;
   for (int r = 0; r < 3; ++r)
     for (int col = 0; col < 3; ++col) {
-      const S dRS = R[r] * dM[col] + R[3 + r] * dM[3 + col] + R[6 + r] * dM[6 + col];
+      const T dRS = R[r] * dM[col] + R[3 + r] * dM[3 + col] + R[6 + r] * dM[6 + col];
       dRq[3 * r + col] += dRS * s[col];
       ds[col] += dRS * o.Rq[3 * r + col];
     }
   // Rq(q / |q|)
-  const S* q = P.quats + 4 * i;
-  const S w = q[0] * o.inv_qnorm, qx = q[1] * o.inv_qnorm, qy = q[2] * o.inv_qnorm, qz = q[3] * o.inv_qnorm;
-  const S* d = dRq;
-  S dqn[4];
+  const T* q = in.q;
+  const T w = q[0] * o.inv_qnorm, qx = q[1] * o.inv_qnorm, qy = q[2] * o.inv_qnorm, qz = q[3] * o.inv_qnorm;
+  const T* d = dRq;
+  T dqn[4];
   dqn[0] = 2 * (-qz * d[1] + qy * d[2] + qz * d[3] - qx * d[5] - qy * d[6] + qx * d[7]);
   dqn[1] = 2 * (qy * d[1] + qz * d[2] + qy * d[3] - 2 * qx * d[4] - w * d[5] + qz * d[6] + w * d[7] - 2 * qx * d[8]);
   dqn[2] = 2 * (-2 * qy * d[0] + qx * d[1] + w * d[2] + qx * d[3] + qz * d[5] - w * d[6] + qz * d[7] - 2 * qy * d[8]);
   dqn[3] = 2 * (-2 * qz * d[0] - w * d[1] + qx * d[2] + w * d[3] - 2 * qz * d[4] + qy * d[5] + qx * d[6] + qy * d[7]);
-  const S qn[4] = {w, qx, qy, qz};
-  const S dot = qn[0] * dqn[0] + qn[1] * dqn[1] + qn[2] * dqn[2] + qn[3] * dqn[3];
-  S* dq = dquats + 4 * i;
-  for (int r = 0; r < 4; ++r) dq[r] = (dqn[r] - qn[r] * dot) * o.inv_qnorm;
+  const T qn[4] = {w, qx, qy, qz};
+  const T dot = qn[0] * dqn[0] + qn[1] * dqn[1] + qn[2] * dqn[2] + qn[3] * dqn[3];
+  for (int r = 0; r < 4; ++r) out.dquat[r] = (dqn[r] - qn[r] * dot) * o.inv_qnorm;
   // mc = R_view m + t
-  S* dmw = dmeans + 3 * i;
-  for (int r = 0; r < 3; ++r) dmw[r] = R[r] * dmc[0] + R[3 + r] * dmc[1] + R[6 + r] * dmc[2] + dm[r];
-  return true;
+  for (int r = 0; r < 3; ++r) out.dmean[r] = R[r] * dmc[0] + R[3 + r] * dmc[1] + R[6 + r] * dmc[2] + dm[r];
 }
 
 template <typename S>
@@ -1110,24 +1238,63 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   S *dmeans = dmeans_t.data_ptr<S>(), *dquats = dquats_t.data_ptr<S>(), *dscales = dscales_t.data_ptr<S>();
   S *dopac = dopac_t.data_ptr<S>(), *dcolors = dcolors_t.data_ptr<S>(), *dchan = dchan_t.data_ptr<S>();
   S* dmeans2d = dmeans2d_t.data_ptr<S>();
-  parallel_chunks(nthreads, N, 1024, [&](int64_t i0, int64_t i1) {
+  // Per Gaussian: the sum of the threads' screen-space gradients, then the projection's backward (16 Gaussians
+  // per step in float, as in the forward). Each output row is written once: gradients, or zeros.
+  using T = std::conditional_t<std::is_same_v<S, float>, VF<float>, S>;
+  constexpr int L = Num<T>::L;
+  parallel_chunks(nthreads, N, 1024, [&](int64_t c0, int64_t c1) {
     auto zero = [](S* p, int64_t i, int width) { std::memset(p + i * width, 0, sizeof(S) * width); };
-    std::vector<S> sum(G);
-    for (int64_t i = i0; i < i1; ++i) {
-      std::fill(sum.begin(), sum.end(), S(0));
-      for (int t = 0; t < nthreads; ++t) {
-        if (!used[t] || !seen_all[static_cast<size_t>(t) * N + i]) continue;
-        const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
+    std::vector<S> sums(static_cast<size_t>(L) * G);  // [lane][G]
+    for (int64_t i0 = c0; i0 < c1; i0 += L) {
+      const int n = static_cast<int>(std::min<int64_t>(L, c1 - i0));
+      bool has[L], any = false;
+      for (int l = 0; l < n; ++l) {
+        const int64_t i = i0 + l;
+        S* sum = sums.data() + static_cast<size_t>(l) * G;
+        std::fill(sum, sum + G, S(0));
+        has[l] = false;  // no tile touched it: its gradients are zero
+        for (int t = 0; t < nthreads; ++t) {
+          if (!used[t] || !seen_all[static_cast<size_t>(t) * N + i]) continue;
+          has[l] = true;
+          const S* src = gbuf_all + (static_cast<size_t>(t) * N + i) * G;
 #pragma GCC ivdep
-        for (int q = 0; q < G; ++q) sum[q] += src[q];
+          for (int q = 0; q < G; ++q) sum[q] += src[q];
+        }
+        dmeans2d[2 * i] = sum[0];
+        dmeans2d[2 * i + 1] = sum[1];
+        any = any || has[l];
       }
-      dmeans2d[2 * i] = sum[0];
-      dmeans2d[2 * i + 1] = sum[1];
-      if (all_zero(sum.data(), G) ||
-          !project_one_backward(P, cam, i, sum.data(), sum.data() + GRAD_GEOM, dmeans, dquats, dscales, dopac,
-                                dcolors, dchan)) {
-        zero(dmeans, i, 3), zero(dquats, i, 4), zero(dscales, i, 3), zero(dopac, i, 1), zero(dcolors, i, KC);
-        zero(dchan, i, C);
+      GaussIn<T> in;
+      ProjOne<T> o;
+      GaussGrad<T> gr;
+      bool live_lane[L] = {};
+      if (any) {
+        gather_inputs(P, i0, n, in);
+        project_one(P, cam, in, o);
+        mask_lanes(o.live, live_lane);
+        auto g = [&](int q) { return gather<T>(sums.data(), 0, n, G, q); };
+        const T gg[5] = {g(0), g(1), g(2), g(3), g(4)};
+        const T grgb[3] = {g(GRAD_GEOM), g(GRAD_GEOM + 1), g(GRAD_GEOM + 2)};
+        const T gnormal[3] = {g(GRAD_GEOM + 4 + C), g(GRAD_GEOM + 5 + C), g(GRAD_GEOM + 6 + C)};
+        project_one_backward(P, cam, in, o, gg, grgb, g(GRAD_GEOM + 3 + C), gnormal, g(GRAD_GEOM + 7 + C), gr);
+      }
+      const int ncoef = P.sh_degree >= 0 ? 3 * (P.sh_degree + 1) * (P.sh_degree + 1) : 3;
+      for (int l = 0; l < n; ++l) {
+        const int64_t i = i0 + l;
+        if (!has[l] || !live_lane[l]) {
+          zero(dmeans, i, 3), zero(dquats, i, 4), zero(dscales, i, 3), zero(dopac, i, 1), zero(dcolors, i, KC);
+          zero(dchan, i, C);
+          continue;
+        }
+        const S* sum = sums.data() + static_cast<size_t>(l) * G;
+        dopac[i] = sum[5];
+        for (int ch = 0; ch < C; ++ch) dchan[static_cast<int64_t>(C) * i + ch] = sum[GRAD_GEOM + 3 + ch];
+        for (int r = 0; r < 3; ++r) dmeans[3 * i + r] = lane(gr.dmean[r], l);
+        for (int r = 0; r < 4; ++r) dquats[4 * i + r] = lane(gr.dquat[r], l);
+        for (int r = 0; r < 3; ++r) dscales[3 * i + r] = lane(gr.dscale[r], l);
+        S* dco = dcolors + static_cast<int64_t>(KC) * i;
+        for (int q = 0; q < ncoef; ++q) dco[q] = lane(gr.dco[q], l);
+        std::fill(dco + ncoef, dco + KC, S(0));  // coefficients above the active degree
       }
     }
   });
