@@ -9,8 +9,9 @@ Scene: a fixed random set of Gaussians in front of the camera, with sizes and op
 scene (log-normal scales with one flat axis, so a few pixels to a few tens of pixels on screen; opacities
 spread over (0, 1) with many nearly opaque), SH degree 3 colours; the 640x480 view is the same view at twice
 the focal length. "C" counts blended channels: 3 = RGB only, 12 = RGB + 9 extra; depth, normal and plane
-distance are always rendered on top. The loss is a fixed random linear function of every output, so every
-gradient path runs. Times are medians over --runs after --warmup runs; the machine is shared, so they are noisy.
+distance are always rendered on top. The backward gets a fixed random upstream gradient on every output, so
+every gradient path runs, and no loss is timed. Times are medians over --runs after --warmup runs; the
+machine is shared, so they are noisy.
 "fwd+bwd CPU ms" is the process CPU time of one forward+backward (all threads together): less sensitive to
 other processes than wall time, but still inflated when they share the cores (hyper-threads, caches).
 The torch reference is slow: by default it is timed only at N <= --torch-max-n and 320x240.
@@ -71,10 +72,9 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
     out = forward()
     names = ["color", "alpha", "depth", "normal", "plane_distance"] + (["channels"] if extra is not None else [])
     g = torch.Generator().manual_seed(1)
-    weights = {k: torch.randn(getattr(out, k).shape, generator=g) for k in names}
-
-    def loss(o):
-        return sum((getattr(o, k) * weights[k]).sum() for k in names)
+    # A fixed upstream gradient on every output ([H, W, C] contiguous, as a loss on the outputs gives), so every
+    # gradient path runs and the time is the rasterizer's alone, not a loss's.
+    upstream = {k: torch.randn(getattr(out, k).shape, generator=g) for k in names}
 
     fwd, fwdbwd, cpu = [], [], []
     for i in range(warmup + runs):
@@ -85,7 +85,8 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
         for p in params.values():
             p.grad = None
         t2, c2 = time.perf_counter(), time.process_time()
-        loss(forward()).backward()
+        o = forward()
+        torch.autograd.backward([getattr(o, k) for k in names], [upstream[k] for k in names])
         t3, c3 = time.perf_counter(), time.process_time()
         if i >= warmup:
             fwd.append((t1 - t0) * 1e3)
