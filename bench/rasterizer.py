@@ -33,6 +33,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from langsurf.splat.rasterize import RenderCamera, rasterize  # noqa: E402
+from langsurf.runtime import keep_freed_memory  # noqa: E402
 
 
 def make_scene(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -104,6 +105,7 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
 
 
 def main(argv: list[str] | None = None) -> int:
+    keep_freed_memory()  # as the langsurf command does
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[10_000, 30_000, 100_000])
     ap.add_argument("--size", nargs="+", default=["320x240", "640x480"])

@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from langsurf.stages.colmap import ColmapConfig, run_colmap
+from langsurf.runtime import keep_freed_memory
 from langsurf.stages.train import TrainConfig, TrainPaths, run_train
 
 DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
@@ -37,6 +38,7 @@ def prepare(work: Path) -> tuple[Path, Path]:
 
 
 def main() -> None:
+    keep_freed_memory()  # as the langsurf command does
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/langsurf_stage1_fox"))
     ap.add_argument("--iterations", default="1000,2000,4000,8000")

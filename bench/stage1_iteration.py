@@ -20,12 +20,14 @@ import torch
 
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import scene as scene_format
+from langsurf.runtime import keep_freed_memory
 from langsurf.splat import losses
 from langsurf.splat.gaussians import init_from_points
 from langsurf.stages.train import TrainConfig, data_to_gaussians, load_views, make_optimizer, render_view, split_views
 
 
 def main() -> None:
+    keep_freed_memory()  # as the langsurf command does
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene", type=Path)
     ap.add_argument("--ply", type=Path)

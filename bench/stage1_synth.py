@@ -21,6 +21,7 @@ import torch
 
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import scene as scene_format
+from langsurf.runtime import keep_freed_memory
 from langsurf.stages.colmap import ColmapConfig, run_colmap
 from langsurf.stages.train import TrainConfig, TrainPaths, data_to_gaussians, load_views, render_view, run_train, split_views
 from langsurf.synth import SynthConfig, generate
@@ -56,6 +57,7 @@ def normal_angles(ply: Path, scene_path: Path, gt_dir: Path, backend: str) -> di
 
 
 def main() -> None:
+    keep_freed_memory()  # as the langsurf command does
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("/tmp/langsurf_stage1_synth"))
     ap.add_argument("--iterations", type=int, default=None, help="default: the automatic CPU schedule")

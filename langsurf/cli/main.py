@@ -8,6 +8,7 @@ import typer
 
 from langsurf import __version__
 from langsurf.errors import LangsurfError
+from langsurf.runtime import keep_freed_memory
 
 app = typer.Typer(
     name="langsurf",
@@ -39,14 +40,16 @@ app.command("synth")(synth.synth)
 app.command("colmap")(colmap.colmap)
 app.command("extract-hcam")(extract_hcam.extract_hcam)
 app.command("fit-autoencoder")(fit_autoencoder.fit_autoencoder)
-app.command("query")(query.query)
 app.command("train")(train.train)
 app.command("render")(render.render)
+app.command("query")(query.query)
 app.add_typer(models.app, name="models")
 app.command("info")(info.info)
 
+
 def main() -> None:
     """Run the CLI: bad input is one line on stderr and exit code 2; a bug keeps its traceback (exit 1)."""
+    keep_freed_memory()
     try:
         app(standalone_mode=True)
     except LangsurfError as e:
