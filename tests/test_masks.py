@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -36,6 +37,40 @@ def test_l_masks_are_whole_objects(generated) -> None:
     for gt, masks in generated:
         for k in range(len(OBJECTS)):
             assert max(iou(m, gt == k) for m in masks["l"]) >= 0.85
+
+
+def _boxes_on_floor(seed: int, boxes: list[tuple[slice, slice, tuple[int, int, int], float]]) -> tuple[np.ndarray, np.ndarray]:
+    """320x240 textured warm-grey floor with textured boxes (rows, cols, rgb, shade) painted in order, so later
+    boxes are in front. Returns image [H, W, 3] uint8 and the visible instance map [H, W] int (-1 = floor)."""
+    h, w = 240, 320
+    rng = np.random.default_rng(seed)
+    blotch = cv2.resize(rng.normal(0, 1, (h // 16, w // 16)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    img = np.array([170.0, 160.0, 148.0]) * (1 + 0.08 * blotch)[..., None] + rng.normal(0, 6, (h, w, 3))
+    gt = np.full((h, w), -1)
+    for k, (rows, cols, rgb, shade) in enumerate(boxes):
+        texture = 1 + 0.06 * blotch[rows, cols, None] + rng.normal(0, 0.03, (*blotch[rows, cols].shape, 1))
+        img[rows, cols] = 255 * ((np.asarray(rgb) / 255.0) ** 2.2 * shade) ** (1 / 2.2) * texture
+        gt[rows, cols] = k
+    return np.clip(img, 0, 255).astype(np.uint8), gt
+
+
+def test_l_splits_touching_objects_of_one_colour() -> None:
+    # An orange box behind another, to its upper right; they differ only by the shading of their faces, which
+    # merging by colour ignores (the old generator gave one l mask: IoU 0.55 and 0.45).
+    orange = (235, 130, 30)
+    img, gt = _boxes_on_floor(0, [(slice(60, 135), slice(140, 220), orange, 0.75), (slice(100, 200), slice(80, 150), orange, 1.0)])
+    masks = ClassicMaskGenerator().generate(img)["l"]
+    for k in range(2):
+        assert max(iou(m, gt == k) for m in masks) >= 0.85
+
+
+def test_l_keeps_an_object_whole_when_another_hides_its_middle() -> None:
+    # The visible part of the back box is two blobs joined along its top edge, but the box in front fills the
+    # gap between them, so it is one occluded object (without that test it is cut in two: IoU 0.49).
+    img, gt = _boxes_on_floor(0, [(slice(80, 160), slice(60, 260), (235, 130, 30), 1.0), (slice(92, 200), slice(125, 195), (40, 75, 215), 1.0)])
+    masks = ClassicMaskGenerator().generate(img)["l"]
+    for k in range(2):
+        assert max(iou(m, gt == k) for m in masks) >= 0.85
 
 
 def test_min_area_drops_small_regions() -> None:

@@ -1,55 +1,74 @@
 """The built-in mask generator "classic": multi-scale classical segmentation, no weights.
 
-s: Felzenszwalb's graph-based segmentation of the image (fine regions).
+s: Felzenszwalb's graph-based segmentation of the image in CIELAB, lightness at half weight (fine regions):
+   texture and shading mostly change lightness, object edges change hue. (On RGB it joined objects of different
+   colours: a yellow cylinder and the orange sphere behind it became one s region.)
 m, l: the s regions merged over their region adjacency graph (skimage.graph) by mean colour, with a small and a
-large CIELAB threshold, so that m joins the parts of a surface and l approaches whole objects. Merging is done
-on region means, which average out texture; lightness counts half, so shading across an object does not split
-it. Every level is a partition of the image, so its masks are disjoint; regions smaller than `min_area` (a
-fraction of the image) are left out.
+   large CIELAB threshold, so that m joins the parts of a surface and l approaches whole objects. Merging is done
+   on region means, which average out texture; lightness counts half, so shading across an object does not split
+   it.
+l, then: colour cannot tell touching objects of one colour apart (on the synthetic scenes the image gradient on
+   their boundary is hardly stronger than inside their texture), so l regions whose shape is clearly two convex
+   blobs side by side are split (see `_split_blobs`).
+Every level is a partition of the image, so its masks are disjoint; regions smaller than `min_area` (a fraction
+of the image) are left out.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+from scipy import ndimage as ndi
 from scipy.ndimage import gaussian_filter
 from skimage import graph
 from skimage.color import rgb2lab
-from skimage.segmentation import felzenszwalb
+from skimage.morphology import convex_hull_image, h_maxima
+from skimage.segmentation import felzenszwalb, watershed
 
 from langsurf.models.base import fit_within
 
+# Splitting l regions; hull deficiency = area of a region's convex hull that the region does not cover:
+SPLIT_AREA = (0.003, 0.2)  # only regions of this share of the image are tried; larger ones are background
+SPLIT_CONVEX = 0.1  # a region (or a union of parts) whose deficiency is below this share of its area is convex
+SPLIT_GAIN = 0.5  # the parts' total hull deficiency must be at most this share of the region's
+SPLIT_OCCLUDED = 0.3  # at most this share of the region's hull deficiency may lie on other object-sized regions
+
 
 class ClassicMaskGenerator:
-    """MaskGenerator: Felzenszwalb regions (s) merged by colour into m and l."""
+    """MaskGenerator: Felzenszwalb regions (s) merged by colour into m and l; two-blob l regions split."""
 
     def __init__(
         self,
-        scale: float = 250.0,
-        sigma: float = 0.8,
+        scale: float = 100.0,
+        sigma: float = 0.5,
         merge_m: float = 8.0,
         merge_l: float = 20.0,
         lightness_weight: float = 0.5,
+        split_l: bool = True,
         min_area: float = 0.0005,
         max_size: int = 400,
     ) -> None:
-        """scale, sigma: Felzenszwalb's parameters at 320x240 (scale grows with the image area);
+        """scale, sigma: Felzenszwalb's parameters at 320x240 on CIELAB / 100 (scale grows with the image area);
         merge_m, merge_l: CIELAB distances between adjacent region means below which they merge;
-        lightness_weight: weight of L* in that distance; min_area: smallest mask kept, as a fraction of the image;
+        lightness_weight: weight of L* in segmentation and in that distance; split_l: split l regions that are
+        two convex blobs; min_area: smallest mask kept, as a fraction of the image;
         max_size: larger images are segmented downscaled to this longest side and the labels scaled back up
-        (nearest), which keeps the time per image about constant (~0.3 s)."""
+        (nearest), which keeps the time per image about constant (~0.15 s)."""
         self.name = "classic"
         self.scale = scale
         self.sigma = sigma
         self.merge_m = merge_m
         self.merge_l = merge_l
         self.lightness_weight = lightness_weight
+        self.split_l = split_l
         self.min_area = min_area
         self.max_size = max_size
 
-    def options(self) -> dict[str, float]:
+    def options(self) -> dict[str, float | bool]:
         return {
             "scale": self.scale, "sigma": self.sigma, "merge_m": self.merge_m, "merge_l": self.merge_l,
-            "lightness_weight": self.lightness_weight, "min_area": self.min_area, "max_size": self.max_size,
+            "lightness_weight": self.lightness_weight, "split_l": self.split_l, "min_area": self.min_area,
+            "max_size": self.max_size,
         }
 
     def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
@@ -67,11 +86,14 @@ class ClassicMaskGenerator:
         h, w = image.shape[:2]
         scale = self.scale * np.sqrt(h * w / (320 * 240))
         min_size = max(4, int(self.min_area * h * w))
-        s = felzenszwalb(image, scale=scale, sigma=self.sigma, min_size=min_size)
-        lab = rgb2lab(gaussian_filter(image.astype(np.float32) / 255.0, sigma=(1, 1, 0)))
+        lab = rgb2lab(image)
         lab[..., 0] *= self.lightness_weight
-        m = _merge(lab, s, self.merge_m)
-        l = _merge(lab, m, self.merge_l)
+        s = felzenszwalb(lab / 100.0, scale=scale, sigma=self.sigma, min_size=min_size)
+        smooth = gaussian_filter(lab, sigma=(1, 1, 0))
+        m = _merge(smooth, s, self.merge_m)
+        l = _merge(smooth, m, self.merge_l)
+        if self.split_l:
+            l = _split_blobs(l, int(SPLIT_AREA[0] * h * w), int(SPLIT_AREA[1] * h * w))
         if (h, w) == (full_h, full_w):
             return {"s": s, "m": m, "l": l}
         rows = np.minimum((np.arange(full_h) + 0.5) * h / full_h, h - 1).astype(int)
@@ -89,6 +111,18 @@ def _merge(lab: np.ndarray, labels: np.ndarray, threshold: float) -> np.ndarray:
     return merged
 
 
+def _adjacent_pairs(labels: np.ndarray) -> np.ndarray:
+    """[P, 2] sorted id pairs (a < b) of the regions of `labels` (ids 0..R-1) that touch (4-neighbours)."""
+    n = int(labels.max()) + 1
+    pairs = np.concatenate([
+        np.stack([labels[:, :-1].ravel(), labels[:, 1:].ravel()], axis=1),
+        np.stack([labels[:-1, :].ravel(), labels[1:, :].ravel()], axis=1),
+    ])
+    pairs = np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1)
+    keys = np.unique(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])  # 1-d unique: 10x faster than axis=0
+    return np.stack([keys // n, keys % n], axis=1)
+
+
 def _rag(lab: np.ndarray, labels: np.ndarray) -> graph.RAG:
     """The region adjacency graph of `labels` (ids 0..R-1) with mean colours, built with numpy.
 
@@ -99,13 +133,7 @@ def _rag(lab: np.ndarray, labels: np.ndarray) -> graph.RAG:
     flat = labels.ravel()
     count = np.bincount(flat, minlength=n).astype(np.float64)
     total = np.stack([np.bincount(flat, weights=lab[..., c].ravel(), minlength=n) for c in range(3)], axis=1)
-    pairs = np.concatenate([
-        np.stack([labels[:, :-1].ravel(), labels[:, 1:].ravel()], axis=1),
-        np.stack([labels[:-1, :].ravel(), labels[1:, :].ravel()], axis=1),
-    ])
-    pairs = np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1)
-    keys = np.unique(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])  # 1-d unique: 10x faster than axis=0
-    pairs = np.stack([keys // n, keys % n], axis=1)
+    pairs = _adjacent_pairs(labels)
     rag = graph.RAG()
     for i in range(n):
         rag.add_node(i, labels=[i], **{"pixel count": count[i], "total color": total[i].copy(), "mean color": total[i] / count[i]})
@@ -126,6 +154,93 @@ def _merge_mean_color(rag: graph.RAG, src: int, dst: int) -> None:
     node["total color"] += rag.nodes[src]["total color"]
     node["pixel count"] += rag.nodes[src]["pixel count"]
     node["mean color"] = node["total color"] / node["pixel count"]
+
+
+def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
+    """labels [H, W] int -> the same partition with two-blob regions split into their convex parts.
+
+    The objects this generator is for (and most objects) look convex, so a region that is clearly not convex
+    but falls into a few convex parts when cut at its narrow places is most likely several objects: each region
+    of `min_px` to `max_px` pixels whose convex-hull deficiency is at least SPLIT_CONVEX of its area is cut into
+    the watershed basins of its distance transform (one per maximum of height >= 1 px), adjacent basins are
+    merged back while their union stays convex, and the cut is kept if it removes at least 1 - SPLIT_GAIN of the
+    deficiency. An object partly hidden behind another looks the same, but there the missing part of its hull
+    is covered by the object in front: a cut is dropped when more than SPLIT_OCCLUDED of the deficiency lies on
+    other regions of object size (the floor or a wall around two touching objects is larger than `max_px`).
+    """
+    out = labels.copy()
+    next_id = int(labels.max()) + 1
+    sizes = np.bincount(labels.ravel())
+    for r, box in enumerate(ndi.find_objects(labels + 1)):
+        if box is None or not min_px <= sizes[r] <= max_px:
+            continue
+        region = np.pad(labels[box] == r, 1)  # [h + 2, w + 2]: the image border counts as the region's edge
+        deficiency = _deficiency(region)
+        if deficiency < SPLIT_CONVEX * sizes[r]:
+            continue
+        parts = _convex_parts(region)  # [h + 2, w + 2] ids 0..K-1, -1 outside
+        if parts.max() < 1 or np.bincount(parts[region]).min() < min_px:
+            continue
+        if sum(_deficiency(parts == i) for i in range(parts.max() + 1)) > SPLIT_GAIN * deficiency:
+            continue
+        gap = convex_hull_image(region[1:-1, 1:-1]) & ~region[1:-1, 1:-1]
+        around = labels[box][gap]
+        object_sized = (sizes[around] >= min_px) & (sizes[around] <= max_px)
+        if object_sized.sum() > SPLIT_OCCLUDED * gap.sum():
+            continue
+        view = out[box]
+        parts = parts[1:-1, 1:-1]
+        for i in range(1, parts.max() + 1):
+            view[parts == i] = next_id
+            next_id += 1
+    return out
+
+
+def _convex_parts(region: np.ndarray) -> np.ndarray:
+    """region [h, w] bool (False on its border) -> [h, w] int: ids 0..K-1 of convex parts, -1 outside."""
+    dist = ndi.distance_transform_edt(region)
+    markers, n = ndi.label(h_maxima(dist, 1.0))
+    if n < 2:
+        return np.where(region, 0, -1)
+    basins = watershed(-dist, markers, mask=region) - 1  # ids 0..n-1, -1 outside
+    rag = graph.RAG()
+    for i in range(n):
+        part = basins == i
+        rag.add_node(i, labels=[i], hull=_hull(part), **{"pixel count": float(part.sum())})
+    for a, b in _adjacent_pairs(basins + 1).tolist():
+        if a > 0:  # 0 is the outside
+            rag.add_edge(a - 1, b - 1, weight=_union_deficiency(rag, a - 1, b - 1))
+    merged = graph.merge_hierarchical(
+        np.maximum(basins, 0), rag, thresh=SPLIT_CONVEX, rag_copy=False, in_place_merge=True,
+        merge_func=_merge_hulls, weight_func=lambda g, src, dst, n: {"weight": _union_deficiency(g, dst, n)},
+    )
+    return np.where(region, merged, -1)
+
+
+def _hull(mask: np.ndarray) -> np.ndarray:
+    """[K, 1, 2] float32: convex hull (x, y) of the pixel squares of `mask`'s boundary pixels."""
+    edge = mask & ~ndi.binary_erosion(mask)
+    ys, xs = np.nonzero(edge)
+    corners = np.stack([xs, ys], axis=1).astype(np.float32)[:, None, :] + np.float32([[0, 0], [1, 0], [0, 1], [1, 1]])
+    return cv2.convexHull(corners.reshape(-1, 1, 2))
+
+
+def _deficiency(mask: np.ndarray) -> float:
+    """Area of the convex hull of `mask`'s pixel squares that `mask` does not cover, in pixels."""
+    return cv2.contourArea(_hull(mask)) - float(mask.sum())
+
+
+def _union_deficiency(rag: graph.RAG, a: int, b: int) -> float:
+    """Hull deficiency of the union of parts a and b, as a share of its area."""
+    na, nb = rag.nodes[a], rag.nodes[b]
+    area = na["pixel count"] + nb["pixel count"]
+    return (cv2.contourArea(cv2.convexHull(np.concatenate([na["hull"], nb["hull"]]))) - area) / area
+
+
+def _merge_hulls(rag: graph.RAG, src: int, dst: int) -> None:
+    node = rag.nodes[dst]
+    node["hull"] = cv2.convexHull(np.concatenate([node["hull"], rag.nodes[src]["hull"]]))
+    node["pixel count"] += rag.nodes[src]["pixel count"]
 
 
 def _masks(labels: np.ndarray, min_px: int) -> list[np.ndarray]:
