@@ -34,7 +34,7 @@ import h5py
 import numpy as np
 
 from langsurf.errors import LangsurfError
-from langsurf.formats.common import atomic_path, open_h5, provenance, read_json_attr, write_attrs
+from langsurf.formats.common import atomic_path, file_digest, open_h5, provenance, read_json_attr, write_attrs
 
 KIND = "langsurf.scene"
 FORMAT_VERSION = 1
@@ -203,6 +203,21 @@ def read(path: str | os.PathLike) -> Scene:
         )
     scene.validate(str(path))
     return scene
+
+
+def verify_image_files(scene: Scene, scene_path: str | os.PathLike) -> dict[str, str]:
+    """{name: sha256} of every image of the scene.h5 at `scene_path`, checked against what it recorded.
+
+    Raises LangsurfError naming the first missing image, or the images whose content changed.
+    """
+    digests = {}
+    for i, img in enumerate(scene.images):
+        path = scene.image_path(Path(scene_path).parent, i)
+        if not path.is_file():
+            raise LangsurfError(f"{path}: image listed in {scene_path} not found")
+        digests[img.name] = file_digest(path)
+    check_image_digests(scene, scene_path, digests)
+    return digests
 
 
 def check_image_digests(scene: Scene, scene_path: str | os.PathLike, digests: Mapping[str, str]) -> None:

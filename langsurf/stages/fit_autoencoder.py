@@ -65,13 +65,7 @@ def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Prog
         raise LangsurfError(f"--heldout {config.heldout}: must be between 0 and 1")
     scene = scene_format.read(scene_path)
     hcam = hcam_format.read(hcam_path)
-    digests = {}
-    for i, img in enumerate(scene.images):
-        path = scene.image_path(data, i)
-        if not path.is_file():
-            raise LangsurfError(f"{path}: image listed in {scene_path} not found")
-        digests[img.name] = file_digest(path)
-    scene_format.check_image_digests(scene, scene_path, digests)
+    digests = scene_format.verify_image_files(scene, scene_path)
     hcam_format.check_images(hcam, digests, hcam_path)
 
     features = np.concatenate([img.features[level] for img in hcam.images for level in LEVELS])  # [N, D]

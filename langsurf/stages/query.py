@@ -109,13 +109,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     if not selected:
         raise LangsurfError(f"--views {config.views!r}: selects no view of {paths.scene} (use --views all)")
     hcam = hcam_format.read(paths.hcam, maps={img.name for _, img in selected})
-    digests = {}
-    for i, img in enumerate(scene.images):
-        image_path = scene.image_path(data, i)
-        if not image_path.is_file():
-            raise LangsurfError(f"{image_path}: image listed in {paths.scene} not found")
-        digests[img.name] = file_digest(image_path)
-    scene_format.check_image_digests(scene, paths.scene, digests)
+    digests = scene_format.verify_image_files(scene, paths.scene)
     hcam_format.check_images(hcam, digests, paths.hcam)
     try:
         encoder = make_encoder(hcam.encoder)
