@@ -19,7 +19,7 @@ def train(
     scene: Annotated[Optional[Path], typer.Option("--scene", help="scene.h5 to train on (default DATA/scene.h5).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="PLY to write (default DATA/stage1.ply); the checkpoint goes beside it (.ckpt).")] = None,
     test_scene: Annotated[Optional[Path], typer.Option("--test-scene", help="A second scene.h5 in the same world frame (e.g. imported from held-out photos): all its images are extra test views.")] = None,
-    iterations: Annotated[Optional[int], typer.Option("--iterations", help="Training iterations. Default scales to the scene for a CPU: 120 per training view, within 1500-7000. The paper's stage 1 (GPU): 7000.")] = None,
+    iterations: Annotated[Optional[int], typer.Option("--iterations", help="Training iterations. Default scales to the scene for a CPU: 180 per training view, within 2000-7000. The paper's stage 1 (GPU): 7000.")] = None,
     downscale: Annotated[Optional[int], typer.Option("--downscale", help="Image downscale factor. Default: the power of two that brings the longer side to <= 320 px (CPU); 1 for full resolution.")] = None,
     eval_split: Annotated[str, typer.Option("--eval-split", help="every8: every 8th image is held out for evaluation; none: train on all images.")] = _D.eval_split,
     seed: Annotated[int, typer.Option("--seed", help="Random seed (initialisation, view order, splits).")] = _D.seed,

@@ -59,7 +59,7 @@ class TrainConfig:
     """Options of `langsurf train`. None means "scale to the scene" (see `resolve`)."""
 
     stage: int = 1
-    iterations: int | None = None  # auto: 120 per training view, between 1500 and 7000 (paper: 7000)
+    iterations: int | None = None  # auto: 180 per training view, between 2000 and 7000 (paper: 7000)
     downscale: int | None = None  # auto: power of two bringing the longer image side to <= 320 px
     eval_split: str = "every8"  # "every8": every 8th image is a test view; "none": train on all
     seed: int = 0
@@ -73,8 +73,12 @@ class TrainConfig:
     grad_threshold: float = 0.0002
     init_opacity: float = 0.1
     random_points: int = 5000  # initial points when scene.h5 has no sparse points
-    lr_means: float = 1.6e-4  # x scene extent, decays exponentially to lr_means_final
+    lr_means: float = 1.6e-4  # x scene extent, decays exponentially to lr_means_final at lr_means_steps
     lr_means_final: float = 1.6e-6
+    # auto: iterations x 30/7. 3DGS decays over 30k steps and its 7k-iteration result (the paper's stage 1) stops
+    # at 7/30 of the decay; decaying fully within a short run froze the positions too early (synthetic scene,
+    # 2000 its: 29.5 dB held out with a full decay, 30.1 dB at 7/30 of a longer one).
+    lr_means_steps: int | None = None
     lr_scales: float = 0.005
     lr_quats: float = 0.001
     lr_opacity: float = 0.05
@@ -89,12 +93,13 @@ class TrainConfig:
 
     def resolve(self, n_train: int, width: int, height: int) -> "TrainConfig":
         """A copy with every automatic field filled in from the scene (training views, image size)."""
-        it = self.iterations or int(min(7000, max(1500, 120 * n_train)))
+        it = self.iterations or int(min(7000, max(2000, 180 * n_train)))
         return dataclasses.replace(
             self,
             iterations=it,
             max_gaussians=self.max_gaussians or width * height,
             sh_every=self.sh_every or max(1, it // 7),
+            lr_means_steps=self.lr_means_steps or (30 * it) // 7,
             densify_from=self.densify_from if self.densify_from is not None else it // 14,
             densify_until=self.densify_until if self.densify_until is not None else it // 2,
             densify_every=self.densify_every or max(20, it // 70),
@@ -241,8 +246,8 @@ def view_order(seed: int, iteration: int, n: int) -> int:
 
 
 def position_lr(config: TrainConfig, extent: float, iteration: int) -> float:
-    """3DGS's exponential decay from lr_means to lr_means_final over the run, scaled by the scene extent."""
-    t = min(iteration / max(config.iterations or 1, 1), 1.0)
+    """3DGS's exponential decay from lr_means to lr_means_final over lr_means_steps, scaled by the scene extent."""
+    t = min(iteration / max(config.lr_means_steps or config.iterations or 1, 1), 1.0)
     return extent * math.exp((1 - t) * math.log(config.lr_means) + t * math.log(config.lr_means_final))
 
 
