@@ -139,6 +139,15 @@ def test_damaged_scene_h5_is_replaced_only_with_force(tmp_path, monkeypatch, cap
     )
 
 
+def test_scene_h5_that_is_a_folder_is_refused_even_with_force(tmp_path, monkeypatch, capsys) -> None:
+    write_strecha(tmp_path, np.random.default_rng(6), 3)
+    (tmp_path / "scene.h5").mkdir()
+    (tmp_path / "scene.h5" / "keep.txt").write_text("user data")
+    for extra in ([], ["--force"]):
+        expect_bad_input(monkeypatch, capsys, tmp_path, "is a folder, not a scene.h5 file", *extra)
+    assert (tmp_path / "scene.h5" / "keep.txt").read_text() == "user data"
+
+
 def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch, capsys) -> None:
     """Strecha poses without points: the points come from triangulating SIFT matches with the known poses."""
     poses = write_strecha(tmp_path, np.random.default_rng(7), 3)

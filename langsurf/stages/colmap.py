@@ -92,6 +92,8 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     if not data_dir.is_dir():
         raise LangsurfError(f"{data_dir}: not a folder")
     scene_path = data_dir / SCENE_FILE
+    if scene_path.is_dir():
+        raise LangsurfError(f"{scene_path}: is a folder, not a scene.h5 file; move it away (--force does not delete folders)")
     existing = None if config.force else _existing_scene(scene_path)
     previous = _previous_source(scene_path)
     source = _detect(data_dir, previous) if config.source == "auto" else config.source
