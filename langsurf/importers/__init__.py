@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,11 +47,13 @@ def is_image(path: Path) -> bool:
     return path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES and not path.name.startswith(".")
 
 
-def digest_files(paths: Iterable[Path], root: Path) -> str:
-    """One sha256 over the names (relative to root) and contents of some files, independent of their order."""
+def digest_files(paths: Iterable[Path], root: Path, digest: Callable[[Path], str] = file_digest) -> str:
+    """One sha256 over the names (relative to root) and contents of some files, independent of their order.
+
+    `digest` gives one file's sha256 (a caller that needs them again passes a cached one)."""
     h = hashlib.sha256()
     for name, p in sorted((Path(os.path.relpath(p, root)).as_posix(), p) for p in paths):
-        h.update(f"{name}\0{file_digest(p)}\n".encode())
+        h.update(f"{name}\0{digest(p)}\n".encode())
     return h.hexdigest()
 
 

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import os
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -105,9 +106,12 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
             raise LangsurfError(f"{data_dir}: no {source} input found (see `langsurf colmap --help` for the layouts)")
         image_files = [p for p in files if is_image(p)]
         pose_files = [p for p in files if not is_image(p)]
-    inputs = {"poses": digest_files(pose_files, data_dir), "images": digest_files(image_files, data_dir)}
+    # Each file is hashed once: the up-to-date check and scene.h5 need the photos' digests again when the scene
+    # points at them (pinhole sources).
+    digest = functools.lru_cache(maxsize=None)(lambda path: file_digest(path))
+    inputs = {"poses": digest_files(pose_files, data_dir, digest), "images": digest_files(image_files, data_dir, digest)}
     options = config.recorded(source)
-    if existing is not None and (done := _up_to_date(existing, scene_path, inputs, options)) is not None:
+    if existing is not None and (done := _up_to_date(existing, scene_path, inputs, options, digest)) is not None:
         return ColmapResult(
             scene_path, source, len(image_files), len(done.images), len(done.points_xyz), _nanmean(done.points_error),
             time.perf_counter() - start, up_to_date=True,
@@ -127,7 +131,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
             if len(imported.points_xyz) == 0:
                 imported = _triangulate(imported, config, work, progress)
         progress("write scene", 0, 1)
-        scene = _scene(imported, data_dir, work)
+        scene = _scene(imported, data_dir, work, digest)
         scene.validate(str(scene_path))
         _install(work / UNDISTORTED_DIR, data_dir / UNDISTORTED_DIR, work)
         if source == "photos":
@@ -196,7 +200,9 @@ def _photos(data_dir: Path, required: bool = True) -> list[Path]:
     return found
 
 
-def _up_to_date(scene: Scene, scene_path: Path, inputs: dict[str, str], options: dict[str, object]) -> Scene | None:
+def _up_to_date(
+    scene: Scene, scene_path: Path, inputs: dict[str, str], options: dict[str, object], digest: Callable[[Path], str]
+) -> Scene | None:
     """The existing scene if it was made from the same inputs with the same options and its images are unchanged.
 
     The images it points to can be copies (undistorted/images), so they are checked against their own digests.
@@ -206,7 +212,7 @@ def _up_to_date(scene: Scene, scene_path: Path, inputs: dict[str, str], options:
         return None
     for i, im in enumerate(scene.images):
         path = scene.image_path(scene_path.parent, i)
-        if im.sha256 and not (path.is_file() and file_digest(path) == im.sha256):
+        if im.sha256 and not (path.is_file() and digest(path) == im.sha256):
             return None
     return scene
 
@@ -407,7 +413,7 @@ def _triangulate(imported: ImportedScene, config: ColmapConfig, work: Path, prog
     )
 
 
-def _scene(imported: ImportedScene, data_dir: Path, work: Path) -> Scene:
+def _scene(imported: ImportedScene, data_dir: Path, work: Path, digest: Callable[[Path], str]) -> Scene:
     """The scene.h5 contents; an image folder inside the workspace is named by where it will be in DATA.
 
     Each image gets the digest of the file scene.h5 will point to (moving the workspace in keeps the bytes).
@@ -415,7 +421,7 @@ def _scene(imported: ImportedScene, data_dir: Path, work: Path) -> Scene:
     image_dir = imported.image_dir
     rel = image_dir.relative_to(work) if image_dir.is_relative_to(work) else Path(os.path.relpath(image_dir, data_dir))
     center, scale = scene_format.normalization_from_cameras(imported.images, imported.points_xyz)
-    images = [dataclasses.replace(im, sha256=file_digest(image_dir / im.name)) for im in imported.images]
+    images = [dataclasses.replace(im, sha256=digest(image_dir / im.name)) for im in imported.images]
     return Scene(
         imported.cameras, images, imported.points_xyz, imported.points_rgb, imported.points_error,
         image_dir=rel.as_posix(), center=center, scale=scale,
