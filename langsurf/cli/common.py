@@ -7,7 +7,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -85,6 +85,14 @@ def progress_display(quiet: bool = False) -> Iterator[Progress]:
         transient=False,
     ) as bar:
         yield _RichProgress(bar)
+
+
+def print_view_rows(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, Callable[[Mapping[str, Any]], str]]]) -> None:
+    """A per-view table: the view name padded to the longest, then each column as (header, cell of a row)."""
+    width = max(len(str(r["view"])) for r in rows)
+    print("  ".join([f"{'view':<{width}}"] + [header for header, _ in columns]))
+    for r in rows:
+        print("  ".join([f"{str(r['view']):<{width}}"] + [cell(r) for _, cell in columns]))
 
 
 def print_summary(title: str, summary: Mapping[str, Any], as_json: bool) -> None:

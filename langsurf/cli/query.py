@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from langsurf.cli.common import DataArg, JsonOpt, QuietOpt, print_summary, progress_display
+from langsurf.cli.common import DataArg, JsonOpt, QuietOpt, print_summary, print_view_rows, progress_display
 from langsurf.models.relevancy import THRESHOLD
 from langsurf.stages.query import QueryConfig, QueryPaths, run_query
 
@@ -33,10 +33,10 @@ def query(
     with progress_display(quiet) as progress:
         result = run_query(paths, config, progress)
     if not as_json:
-        width = max(len(str(r["view"])) for r in result.rows)
-        print(f"{'view':<{width}}  split  level  max relevancy  mask area")
-        for r in result.rows:
-            print(f"{r['view']:<{width}}  {r['split']:<5}  {r['level']:<5}  {r['max_relevancy']:13.3f}  {100 * r['mask_area']:8.1f}%")
+        print_view_rows(result.rows, [
+            ("split", lambda r: f"{r['split']:<5}"), ("level", lambda r: f"{r['level']:<5}"),
+            ("max relevancy", lambda r: f"{r['max_relevancy']:13.3f}"), ("mask area", lambda r: f"{100 * r['mask_area']:8.1f}%"),
+        ])  # fmt: skip
     summary = {
         "text": result.text,
         "encoder": result.encoder,

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from langsurf.cli.common import BackendOpt, DataArg, JsonOpt, QuietOpt, print_summary, progress_display
+from langsurf.cli.common import BackendOpt, DataArg, JsonOpt, QuietOpt, print_summary, print_view_rows, progress_display
 from langsurf.stages.render import RenderConfig, RenderPaths, run_render
 
 
@@ -30,8 +30,7 @@ def render(
     with progress_display(quiet) as progress:
         result = run_render(paths, config, progress)
     if not as_json:
-        width = max(len(str(r["view"])) for r in result.rows)
-        print(f"{'view':<{width}}  split  psnr    ssim")
-        for r in result.rows:
-            print(f"{r['view']:<{width}}  {r['split']:<5}  {r['psnr']:6.2f}  {r['ssim']:.4f}")
+        print_view_rows(result.rows, [
+            ("split", lambda r: f"{r['split']:<5}"), ("psnr  ", lambda r: f"{r['psnr']:6.2f}"), ("ssim", lambda r: f"{r['ssim']:.4f}"),
+        ])  # fmt: skip
     print_summary("render", {"out": result.out_dir, "views": len(result.rows), "psnr": result.psnr, "ssim": result.ssim}, as_json)

@@ -38,8 +38,9 @@ from langsurf.models.registry import make_encoder
 from langsurf.progress import Progress, no_progress
 from langsurf.stages.extract_hcam import load_image
 from langsurf.stages.render import select_views, write_png
+from langsurf.stages.train import TrainConfig
 
-EVAL_SPLIT = "every8"  # test views = every 8th image, as `langsurf train` holds out by default
+EVAL_SPLIT = TrainConfig.eval_split  # test views: those `langsurf train` holds out by default (every 8th)
 PNG_SUFFIXES = ("_heatmap.png", "_mask.png", "_overlay.png")
 SUMMARY_FILES = ("query.csv", "query.json")
 COLUMNS = ["view", "split", "level", "max_relevancy", "mask_area", "mask_pixels"]

@@ -24,7 +24,7 @@ from langsurf.formats import scene as scene_format
 from langsurf.formats.common import atomic_path
 from langsurf.progress import Progress, no_progress
 from langsurf.splat import losses
-from langsurf.stages.train import View, background_tensor, data_to_gaussians, downscale_for, load_views, render_view, split_views
+from langsurf.stages.train import TrainConfig, View, background_tensor, data_to_gaussians, downscale_for, load_views, render_view, split_views
 
 
 @dataclass
@@ -113,7 +113,7 @@ def run_render(paths: RenderPaths, config: RenderConfig, progress: Progress = no
     extra: list[View] = []
     if paths.test_scene is not None:
         extra, _ = load_views(paths.test_scene, scene_format.read(paths.test_scene), downscale)
-    selected = select_views(views, extra, config.views, options.get("eval_split", "every8"))
+    selected = select_views(views, extra, config.views, options.get("eval_split", TrainConfig.eval_split))
     if not selected:
         raise LangsurfError(f"--views {config.views}: no such views in {paths.scene} (trained with --eval-split none? use --views all)")
     g = data_to_gaussians(data)
