@@ -147,6 +147,26 @@ def test_cpu_renders_without_grad_and_with_partial_upstream() -> None:
     torch.testing.assert_close(la["means"].grad, lb["means"].grad, rtol=1e-3, atol=1e-3 * float(lb["means"].grad.abs().max()))
 
 
+def test_cpu_reads_upstream_gradients_of_any_layout() -> None:
+    """The kernel reads the upstream gradients with their strides: planar, [H, W, C] and broadcast give one answer."""
+    params, cam = random_scene(200, seed=9, dtype=torch.float32, sh_degree=2, channels=4)
+    g = torch.Generator().manual_seed(3)
+    w = {k: torch.randn(getattr(render("cpu", params, cam, 2)[0], k).shape, generator=g) for k in ("color", "channels", "normal")}
+    grads = []
+    for layout in ("hwc", "planar"):
+        out, leaves = render("cpu", params, cam, 2)
+        loss = out.depth.sum()  # a broadcast (stride 0) gradient
+        for k, wk in w.items():
+            img = getattr(out, k)
+            # the same sum; the gradient reaching the kernel is [H, W, C]-contiguous or planar-contiguous
+            loss = loss + ((img * wk).sum() if layout == "hwc" else (img.permute(2, 0, 1) * wk.permute(2, 0, 1).contiguous()).sum())
+        loss.backward()
+        grads.append({k: leaves[k].grad for k in PARAMS})
+    for k in PARAMS:
+        assert float(grads[0][k].abs().max()) > 0, k
+        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-5, atol=1e-6 * float(grads[0][k].abs().max()))
+
+
 @pytest.mark.parametrize("backend", ["torch", "cpu"])
 def test_tiny_optimisation_loss_curve(backend: str) -> None:
     """A 3DGS fit of a target image; both backends must trace the same loss curve (checked against torch)."""

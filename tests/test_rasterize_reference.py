@@ -234,11 +234,43 @@ def _valid() -> dict:
         (lambda g: g.update(colors=torch.zeros(1, 4, 3, dtype=torch.float64)), "colors must have shape"),
     ],
 )
-def test_bad_gaussians_raise(change, message: str) -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_gaussians_raise(change, message: str, backend: str) -> None:
     g = _valid()
     change(g)
     with pytest.raises(LangsurfError, match=message):
-        rasterize(**g, camera=camera(), backend="torch")
+        rasterize(**g, camera=camera(), backend=backend)
+
+
+@pytest.mark.parametrize(
+    "tensor, index, value, message",
+    [
+        ("colors", (2500, 15, 2), float("nan"), "colors contains NaN"),  # a coefficient degree 1 does not use
+        ("channels", (2999, 4), float("-inf"), "channels contains NaN"),
+        ("background", (1,), float("nan"), "background contains NaN"),
+        ("means", (1700, 2), float("inf"), "means contains NaN"),
+        ("opacities", (2048,), -0.01, "opacities must be activated"),
+        ("scales", (17, 0), -1e-6, "scales must be activated"),
+    ],
+)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_bad_value_in_a_large_float32_set_raises(tensor: str, index: tuple, value: float, message: str, backend: str) -> None:
+    gen = torch.Generator().manual_seed(0)
+    n = 3000  # several of the kernel's chunks of 1024 and its 16-lane steps
+    g = dict(
+        means=torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 3.0]),
+        quats=torch.randn(n, 4, generator=gen),
+        scales=torch.rand(n, 3, generator=gen) * 0.05,
+        opacities=torch.rand(n, generator=gen),
+        colors=torch.randn(n, 16, 3, generator=gen),
+        channels=torch.randn(n, 5, generator=gen),
+        background=torch.zeros(3),
+    )
+    cam = RenderCamera(torch.eye(4), camera().K.float(), W, H)
+    rasterize(**g, camera=cam, sh_degree=1, backend=backend)  # valid as generated
+    g[tensor][index] = value
+    with pytest.raises(LangsurfError, match=message):
+        rasterize(**g, camera=cam, sh_degree=1, backend=backend)
 
 
 def test_bad_camera_and_options_raise() -> None:

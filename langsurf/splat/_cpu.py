@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from langsurf.errors import LangsurfError
-from langsurf.splat.rasterize import RenderCamera, RenderOutput
+from langsurf.splat.rasterize import RenderCamera, RenderOutput, check_values
 
 _CSRC = Path(__file__).parent / "csrc"
 _BASE_FLAGS = ["-O3", "-pthread", "-fno-math-errno", "-Wno-psabi", "-DNDEBUG"]
@@ -123,7 +123,8 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, means, quats, scales, opacities, colors, channels, anchor, background, camera, sh_degree):
         ext = extension()
         args = (camera.viewmat, camera.K, int(camera.width), int(camera.height), float(camera.near), float(camera.far))
-        out = ext.forward(means, quats, scales, opacities, colors, channels, background, *args, sh_degree)
+        problems, out = ext.forward(means, quats, scales, opacities, colors, channels, background, *args, sh_degree)
+        check_values(problems)
         color, chan, alpha, depth, normal, plane, means2d, radii, geom, feats, offsets, ids, tfinal, last = out
         ctx.save_for_backward(means, quats, scales, opacities, colors, channels, background, geom, feats, offsets, ids, tfinal, last)
         ctx.args = args
@@ -135,7 +136,7 @@ class _Rasterize(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_color, g_chan, g_alpha, g_depth, g_normal, g_plane, _g_means2d, _g_radii):
         means, quats, scales, opacities, colors, channels, background, *state = ctx.saved_tensors
-        grads = [None if g is None else g.contiguous() for g in (g_color, g_chan, g_alpha, g_depth, g_normal, g_plane)]
+        grads = [g_color, g_chan, g_alpha, g_depth, g_normal, g_plane]  # any strides: the kernel reads them
         dmeans, dquats, dscales, dopac, dcolors, dchan, dmeans2d = extension().backward(
             means, quats, scales, opacities, colors, channels, background, *ctx.args, ctx.sh_degree, *state, grads
         )

@@ -88,6 +88,8 @@ def rasterize(
     if background is None:
         background = means.new_zeros(3)
     name = _choose_backend(backend, means.device)
+    if name != "cpu" or means.shape[0] == 0:  # the cpu kernel checks the values in its projection pass
+        check_values(value_problems(means, quats, scales, opacities, colors, channels, background))
     if means.shape[0] == 0:
         return _empty(means, quats, scales, opacities, colors, camera, channels, background)
     if name == "torch":
@@ -138,6 +140,7 @@ def _validate(
     background: Tensor | None,
     sh_degree: int | None,
 ) -> None:
+    """Shapes, dtypes, devices and the camera; the Gaussians' values are `value_problems`' business."""
     n = means.shape[0] if means.dim() == 2 else -1
     expected = {"means": (means, (n, 3)), "quats": (quats, (n, 4)), "scales": (scales, (n, 3)), "opacities": (opacities, (n,))}
     if sh_degree is None:
@@ -166,24 +169,6 @@ def _validate(
             raise LangsurfError(f"{name} must be a floating-point tensor, got {t.dtype}")
         if t.dtype != means.dtype or t.device != means.device:
             raise LangsurfError(f"{name} is {t.dtype} on {t.device}, but means is {means.dtype} on {means.device}")
-    # One reduction per tensor and a single device sync: validation must stay cheap next to rendering.
-    names = list(expected)
-    with torch.no_grad():
-        stats = [t.sum() for t, _ in expected.values()]  # NaN and inf survive a sum
-        if n > 0:
-            stats += [scales.min(), *torch.aminmax(opacities), (quats * quats).matmul(quats.new_ones(4)).min()]
-        values = torch.stack([v.to(torch.float64) for v in stats]).tolist()
-    for name, total in zip(names, values):
-        if not math.isfinite(total):
-            raise LangsurfError(f"{name} contains NaN or infinite values: check the optimisation (learning rate)")
-    if n > 0:
-        smin, omin, omax, qmin = values[len(names) :]
-        if smin < 0:
-            raise LangsurfError("scales must be activated (>= 0): pass exp(log_scales)")
-        if omin < 0 or omax > 1:
-            raise LangsurfError("opacities must be activated (in [0, 1]): pass sigmoid(logits)")
-        if qmin == 0:
-            raise LangsurfError("quats contains a zero quaternion: rotations need a non-zero wxyz quaternion")
     viewmat, K = camera.viewmat, camera.K
     if tuple(viewmat.shape) != (4, 4) or tuple(K.shape) != (3, 3):
         raise LangsurfError(f"camera.viewmat must be [4, 4] and camera.K [3, 3], got {list(viewmat.shape)}, {list(K.shape)}")
@@ -195,6 +180,47 @@ def _validate(
         raise LangsurfError(f"camera image size must be positive, got {camera.width}x{camera.height}")
     if not (0 < camera.near < camera.far) or math.isnan(camera.far):
         raise LangsurfError(f"camera clipping planes need 0 < near < far, got near={camera.near}, far={camera.far}")
+
+
+# Problems with the input values, as the bits the cpu kernel returns (csrc/rasterize.cpp, ValueProblem); the
+# first one set is reported.
+_INPUTS = ("means", "quats", "scales", "opacities", "colors", "channels", "background")
+_VALUE_ERRORS = [
+    *(f"{name} contains NaN or infinite values: check the optimisation (learning rate)" for name in _INPUTS),
+    "scales must be activated (>= 0): pass exp(log_scales)",
+    "opacities must be activated (in [0, 1]): pass sigmoid(logits)",
+    "quats contains a zero quaternion: rotations need a non-zero wxyz quaternion",
+]
+
+
+def value_problems(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    channels: Tensor | None,
+    background: Tensor,
+) -> int:
+    """The problem bits of `_VALUE_ERRORS` for these inputs, from one reduction each and a single device sync."""
+    tensors = [means, quats, scales, opacities, colors, channels if channels is not None else means[:0], background]
+    with torch.no_grad():
+        stats = [t.sum() for t in tensors]  # NaN and inf survive a sum
+        if means.shape[0] > 0:
+            stats += [scales.min(), *torch.aminmax(opacities), (quats * quats).matmul(quats.new_ones(4)).min()]
+        values = torch.stack([v.to(torch.float64) for v in stats]).tolist()
+    bits = sum(1 << k for k, total in enumerate(values[: len(tensors)]) if not math.isfinite(total))
+    if means.shape[0] > 0:
+        smin, omin, omax, qmin = values[len(tensors) :]
+        bits |= (smin < 0) << 7 | (omin < 0 or omax > 1) << 8 | (qmin == 0) << 9
+    return bits
+
+
+def check_values(bits: int) -> None:
+    """Raise LangsurfError for the first problem set in `bits` (from `value_problems` or the cpu kernel)."""
+    for k, message in enumerate(_VALUE_ERRORS):
+        if bits >> k & 1:
+            raise LangsurfError(message)
 
 
 def _empty(

@@ -508,6 +508,51 @@ inline void gather_inputs(const Params<typename Num<T>::S>& P, int64_t i0, int n
   }
 }
 
+// Problems with the input values that the forward reports (bits of its first result). rasterize.py turns them
+// into errors, and computes the same bits with torch reductions for the other backends.
+enum ValueProblem : int {
+  NONFINITE_MEANS = 1 << 0,  // NaN or +-inf in means, quats, scales, opacities, colors, channels, background
+  NONFINITE_QUATS = 1 << 1,
+  NONFINITE_SCALES = 1 << 2,
+  NONFINITE_OPACITIES = 1 << 3,
+  NONFINITE_COLORS = 1 << 4,
+  NONFINITE_CHANNELS = 1 << 5,
+  NONFINITE_BACKGROUND = 1 << 6,
+  NEGATIVE_SCALE = 1 << 7,
+  OPACITY_OUT_OF_RANGE = 1 << 8,  // outside [0, 1]
+  ZERO_QUATERNION = 1 << 9,
+};
+
+// False if p[0, n) holds a NaN or an infinity (x * 0 is NaN for those, 0 for every finite x); vectorises.
+template <typename S>
+inline bool all_finite(const S* p, int64_t n) {
+  S acc = 0;
+  for (int64_t i = 0; i < n; ++i) acc += p[i] * S(0);
+  return acc == S(0);
+}
+
+// The ValueProblem bits of Gaussians [i0, i1). Run on each chunk just before it is projected, so the chunk's
+// inputs are read from memory once.
+template <typename S>
+int value_problems(const Params<S>& P, int64_t i0, int64_t i1) {
+  const int64_t n = i1 - i0, kc = P.sh_degree >= 0 ? 3 * static_cast<int64_t>(P.K) : 3;
+  int bits = 0;
+  if (!all_finite(P.means + 3 * i0, 3 * n)) bits |= NONFINITE_MEANS;
+  if (!all_finite(P.quats + 4 * i0, 4 * n)) bits |= NONFINITE_QUATS;
+  if (!all_finite(P.scales + 3 * i0, 3 * n)) bits |= NONFINITE_SCALES;
+  if (!all_finite(P.opac + i0, n)) bits |= NONFINITE_OPACITIES;
+  if (!all_finite(P.colors + kc * i0, kc * n)) bits |= NONFINITE_COLORS;
+  if (!all_finite(P.channels + P.C * i0, P.C * n)) bits |= NONFINITE_CHANNELS;
+  bool negative = false, outside = false, zero_q = false;
+  for (int64_t i = 3 * i0; i < 3 * i1; ++i) negative |= P.scales[i] < S(0);
+  for (int64_t i = i0; i < i1; ++i) outside |= !(P.opac[i] >= S(0) && P.opac[i] <= S(1));
+  for (int64_t i = i0; i < i1; ++i) {
+    const S* q = P.quats + 4 * i;
+    zero_q |= q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] == S(0);
+  }
+  return bits | (negative ? NEGATIVE_SCALE : 0) | (outside ? OPACITY_OUT_OF_RANGE : 0) | (zero_q ? ZERO_QUATERNION : 0);
+}
+
 // Everything the projection computes for one Gaussian (or 16); the backward recomputes it instead of storing it.
 template <typename T>
 struct ProjOne {
@@ -667,6 +712,27 @@ inline void load_row(VF<S>& v, const S* src, int n) {
     std::memcpy(&v, src, sizeof(S) * n);
 }
 
+// An upstream gradient image [channels, H, W] or [H, W] with whatever strides autograd gives it (the planar
+// view of an [H, W, C] gradient has column stride C), or undefined: zero.
+template <typename S>
+struct GradImage {
+  const S* p = nullptr;
+  int64_t sc = 0, sy = 0, sx = 0;  // element strides of channel, row and column
+  explicit GradImage(const torch::Tensor& t) {
+    if (!t.defined()) return;
+    p = t.data_ptr<S>();
+    const int64_t d = t.dim();
+    sx = t.stride(d - 1), sy = t.stride(d - 2), sc = d == 3 ? t.stride(0) : 0;
+  }
+  explicit operator bool() const { return p != nullptr; }
+  // The first n lanes of channel ch on row y from column x0; other lanes are kept.
+  void load(VF<S>& v, int ch, int y, int x0, int n) const {
+    const S* q = p + ch * sc + y * sy + x0 * sx;
+    if (sx == 1) return load_row(v, q, n);
+    for (int l = 0; l < n; ++l) v[l] = q[l * sx];
+  }
+};
+
 // Per-row lists of one tile: for each of its 16 rows, the positions (in the tile's depth-ordered list) of the
 // Gaussians whose alpha >= 1/255 ellipse meets that row's pixel centres, in depth order.
 class RowLists {
@@ -742,8 +808,10 @@ inline void blend_features(const VF<S>* w, const int32_t* ids, int n, const S* f
   }
 }
 
+// Returns the ValueProblem bits and, when there are none, the images and the state the backward needs.
 template <typename S>
-std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam, torch::TensorOptions fopt) {
+std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, const Camera<S>& cam,
+                                                            torch::TensorOptions fopt) {
   Timer timer;
   auto& ws = workspace<S>();
   const int64_t N = P.N;
@@ -767,7 +835,9 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   // Projection: 16 Gaussians per step in float (one per lane), one at a time in double.
   using T = std::conditional_t<std::is_same_v<S, float>, VF<float>, S>;
   constexpr int L = Num<T>::L;
+  std::atomic<int> problems{all_finite(P.background, 3) ? 0 : NONFINITE_BACKGROUND};
   parallel_chunks(nthreads, N, 1024, [&](int64_t c0, int64_t c1) {
+    if (const int bits = value_problems(P, c0, c1)) problems.fetch_or(bits, std::memory_order_relaxed);
     for (int64_t i0 = c0; i0 < c1; i0 += L) {
       const int n = static_cast<int>(std::min<int64_t>(L, c1 - i0));
       GaussIn<T> in;
@@ -816,6 +886,7 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
     }
   });
   timer.lap("project");
+  if (problems.load()) return {problems.load(), {}};
 
   // Depth order of the live Gaussians, ties by index.
   auto& ids = ws.live_ids;
@@ -944,8 +1015,8 @@ std::vector<torch::Tensor> forward_impl(const Params<S>& P, const Camera<S>& cam
   });
   timer.lap("raster");
   timer.report("forward");
-  return {color_t, chan_t, alpha_t, depth_t, normal_t, plane_t, means2d_t, radii_t,
-          geom_t,  feats_t, offsets_t, tile_ids_t, tfinal_t, last_t};
+  return {0, {color_t, chan_t, alpha_t, depth_t, normal_t, plane_t, means2d_t, radii_t, geom_t, feats_t, offsets_t,
+             tile_ids_t, tfinal_t, last_t}};
 }
 
 // The gradients of one Gaussian (or 16) w.r.t. its position, rotation, scale and colour coefficients.
@@ -1082,12 +1153,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   const int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
   const S* tfinal = tfinal_t.data_ptr<S>();
   const int32_t* lastp = last_t.data_ptr<int32_t>();
-  // Upstream gradients (undefined = zero), planar: color [3,H,W], channels [C,H,W], alpha, depth, normal [3,H,W], plane.
-  auto ptr = [](const torch::Tensor& t) -> const S* { return t.defined() ? t.data_ptr<S>() : nullptr; };
-  const S *g_color = ptr(grads_in[0]), *g_chan = ptr(grads_in[1]), *g_alpha = ptr(grads_in[2]);
-  const S *g_depth = ptr(grads_in[3]), *g_normal = ptr(grads_in[4]), *g_plane = ptr(grads_in[5]);
+  // Upstream gradients as autograd gives them: color [3,H,W], channels [C,H,W], alpha, depth, normal [3,H,W], plane.
+  const GradImage<S> g_color(grads_in[0]), g_chan(grads_in[1]), g_alpha(grads_in[2]), g_depth(grads_in[3]),
+      g_normal(grads_in[4]), g_plane(grads_in[5]);
   const S bg[3] = {P.background[0], P.background[1], P.background[2]};
-  const int64_t HW = static_cast<int64_t>(H) * W;  // the images are planar [channels, H, W]
 
   ws.grads.resize(static_cast<size_t>(nthreads) * N * G);
   ws.seen.resize(static_cast<size_t>(nthreads) * N);
@@ -1135,16 +1204,17 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
           row_last[r] = std::max(row_last[r], lastp[o + l]);
         }
         load_row(T[r], tfinal + o, tw);
+        const int y = y0 + r;
         if (g_color)
-          for (int ch = 0; ch < 3; ++ch) load_row(gp[ch * TILE], g_color + ch * HW + o, tw);
+          for (int ch = 0; ch < 3; ++ch) g_color.load(gp[ch * TILE], ch, y, x0, tw);
         if (g_chan)
-          for (int ch = 0; ch < C; ++ch) load_row(gp[(3 + ch) * TILE], g_chan + ch * HW + o, tw);
-        if (g_depth) load_row(gp[(3 + C) * TILE], g_depth + o, tw);
+          for (int ch = 0; ch < C; ++ch) g_chan.load(gp[(3 + ch) * TILE], ch, y, x0, tw);
+        if (g_depth) g_depth.load(gp[(3 + C) * TILE], 0, y, x0, tw);
         if (g_normal)
-          for (int r3 = 0; r3 < 3; ++r3) load_row(gp[(4 + C + r3) * TILE], g_normal + r3 * HW + o, tw);
-        if (g_plane) load_row(gp[(7 + C) * TILE], g_plane + o, tw);
+          for (int r3 = 0; r3 < 3; ++r3) g_normal.load(gp[(4 + C + r3) * TILE], r3, y, x0, tw);
+        if (g_plane) g_plane.load(gp[(7 + C) * TILE], 0, y, x0, tw);
         V gbg = V{} + S(0);  // d/d(final T): background colour and alpha = 1 - T
-        if (g_alpha) load_row(gbg, g_alpha + o, tw), gbg = -gbg;
+        if (g_alpha) g_alpha.load(gbg, 0, y, x0, tw), gbg = -gbg;
         for (int ch = 0; ch < 3; ++ch) gbg += gp[ch * TILE] * bg[ch];
         Racc[r] = T[r] * gbg;
         max_last = std::max(max_last, row_last[r]);
@@ -1337,14 +1407,14 @@ void check_inputs(const std::vector<torch::Tensor>& ts) {
 
 }  // namespace
 
-std::vector<torch::Tensor> rasterize_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+std::pair<int64_t, std::vector<torch::Tensor>> rasterize_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                              torch::Tensor opac, torch::Tensor colors, torch::Tensor channels,
                                              torch::Tensor background, torch::Tensor viewmat, torch::Tensor K,
                                              int64_t width, int64_t height, double near, double far,
                                              int64_t sh_degree) {
   check_inputs({means, quats, scales, opac, colors, channels, background});
   std::lock_guard<std::mutex> lock(call_mutex);  // the workspace is shared
-  std::vector<torch::Tensor> out;
+  std::pair<int64_t, std::vector<torch::Tensor>> out;
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_forward", [&] {
     auto P = make_params<scalar_t>(means, quats, scales, opac, colors, channels, background, sh_degree);
     Camera<scalar_t> cam(viewmat, K, width, height, near, far);
@@ -1363,8 +1433,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means, torch::Tensor
   std::vector<torch::Tensor> grads;  // None (an output not in the loss) becomes an undefined tensor = zero
   for (auto& g : upstream) grads.push_back(g.has_value() ? *g : torch::Tensor());
   check_inputs({means, quats, scales, opac, colors, channels, background, geom, feats, tfinal});
-  for (auto& g : grads)
-    if (g.defined()) check_inputs({means, g});
+  for (auto& g : grads)  // any strides: GradImage reads them
+    TORCH_CHECK(!g.defined() || (g.device().is_cpu() && g.scalar_type() == means.scalar_type()),
+                "langsurf cpu rasterizer: upstream gradients must be CPU tensors of the parameters' dtype");
   std::lock_guard<std::mutex> lock(call_mutex);
   std::vector<torch::Tensor> out;
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_backward", [&] {
