@@ -164,7 +164,8 @@ def test_cpu_reads_upstream_gradients_of_any_layout() -> None:
         grads.append({k: leaves[k].grad for k in PARAMS})
     for k in PARAMS:
         assert float(grads[0][k].abs().max()) > 0, k
-        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-5, atol=1e-6 * float(grads[0][k].abs().max()))
+        # the two runs add tile contributions in different orders (dynamic scheduling): float32 rounding differs
+        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-4, atol=1e-4 * float(grads[0][k].abs().max()))
 
 
 @pytest.mark.parametrize("backend", ["torch", "cpu"])

@@ -34,6 +34,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <functional>
+#include <limits>
 #include <mutex>
 #include <optional>
 #include <thread>
@@ -523,12 +524,20 @@ enum ValueProblem : int {
   ZERO_QUATERNION = 1 << 9,
 };
 
-// False if p[0, n) holds a NaN or an infinity (x * 0 is NaN for those, 0 for every finite x); vectorises.
+// False if p[0, n) holds a NaN or an infinity: a value is finite iff its bits without the sign are below those of
+// +inf. An integer max reduction, which the compiler vectorises (a float sum would run one add at a time).
 template <typename S>
 inline bool all_finite(const S* p, int64_t n) {
-  S acc = 0;
-  for (int64_t i = 0; i < n; ++i) acc += p[i] * S(0);
-  return acc == S(0);
+  using U = std::conditional_t<sizeof(S) == 4, uint32_t, uint64_t>;
+  const S inf = std::numeric_limits<S>::infinity();
+  U inf_bits, largest = 0;
+  std::memcpy(&inf_bits, &inf, sizeof(U));
+  for (int64_t i = 0; i < n; ++i) {
+    U u;
+    std::memcpy(&u, p + i, sizeof(U));
+    largest = std::max<U>(largest, u & (~U(0) >> 1));  // without the sign bit
+  }
+  return largest < inf_bits;
 }
 
 // The ValueProblem bits of Gaussians [i0, i1). Run on each chunk just before it is projected, so the chunk's
@@ -1134,6 +1143,98 @@ inline void project_one_backward(const Params<typename Num<T>::S>& P, const Came
   for (int r = 0; r < 3; ++r) out.dmean[r] = R[r] * dmc[0] + R[3 + r] * dmc[1] + R[6 + r] * dmc[2] + dm[r];
 }
 
+// One tile's backward state: per row, the transmittance (walked back to front), the colour-and-more accumulated
+// behind the current Gaussian (Racc), the forward's last contributor per pixel, and the upstream gradients.
+template <typename S>
+struct TileState {
+  VF<S> T[TILE], Racc[TILE], px;
+  VM<S> last[TILE];
+  int row_last[TILE];  // max of last over the row
+  const VF<S>* gpix;  // [F][TILE] upstream gradient of each feature, per row
+  int y0, tw, th;
+};
+
+// The backward of one Gaussian (position kk in the tile's list) over the tile's rows: updates T and Racc, and
+// fills acc with its per-lane gradient sums (GRAD_GEOM screen-space terms, then the F features). Returns false
+// if it contributed to no pixel (acc is then untouched). NF > 0 fixes F at compile time, so the F feature
+// accumulators live in registers across the rows; NF = 0 keeps them in acc (any F).
+template <typename S, int NF>
+inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* f, int kk, VF<S>* acc) {
+  using V = VF<S>;
+  using Mk = VM<S>;
+  const int F = NF > 0 ? NF : F_any;
+  const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
+  const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
+  const V dx = ts.px - mx;
+  const V dx2 = dx * dx;
+  const Mk kv = Mk{} + kk;
+  bool touched = false;
+  V dgeo[GRAD_GEOM];
+  V dfeat_reg[NF > 0 ? NF : 1];
+  V* dfeat = NF > 0 ? dfeat_reg : acc + GRAD_GEOM;
+  int r0, r1;
+  row_range(my - S(ts.y0), g[6], ts.th, r0, r1);
+  for (int r = r0; r < r1; ++r) {
+    if (kk >= ts.row_last[r]) continue;
+    const S dy = S(ts.y0 + r) + S(0.5) - my;
+    const S dy2 = dy * dy;
+    if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, ts.px[0], ts.px[ts.tw - 1])) continue;
+    const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
+    const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
+    const V ae = op * e;
+    const V a = ae < S(ALPHA_MAX) ? ae : S(ALPHA_MAX);
+    const Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < ts.last[r]);
+    if (!any_lane(ok)) continue;
+    if (!touched) {
+      touched = true;
+      for (int q = 0; q < GRAD_GEOM; ++q) dgeo[q] = V{} + S(0);
+#pragma GCC unroll 32
+      for (int ch = 0; ch < F; ++ch) dfeat[ch] = V{} + S(0);
+    }
+    const V inv_om = vrecip(S(1) - a);
+    const V Tb = ok ? ts.T[r] * inv_om : ts.T[r];  // transmittance in front of this Gaussian
+    const V aa = ok ? a : S(0);
+    const V wgt = aa * Tb;
+    // One pass over the features: g . f for this Gaussian, and d/d(feature) += weight * g.
+    const V* gpr = ts.gpix + r;
+    V gf = V{} + S(0);
+#pragma GCC unroll 32
+    for (int ch = 0; ch < F; ++ch) {
+      const V gp = gpr[ch * TILE];
+      gf += gp * f[ch];
+      dfeat[ch] += wgt * gp;
+    }
+    const V dal = ok ? Tb * gf - ts.Racc[r] * inv_om : S(0);
+    ts.Racc[r] += wgt * gf;
+    ts.T[r] = Tb;
+    const Mk unclamped = ae <= S(ALPHA_MAX);
+    const V dp = unclamped ? aa * dal : S(0);  // d/d(power)
+    dgeo[0] += (A * dx + B * dy) * dp;
+    dgeo[1] += (Cc * dy + B * dx) * dp;
+    dgeo[2] += S(-0.5) * dx2 * dp;
+    dgeo[3] += -(dx * dy) * dp;
+    dgeo[4] += S(-0.5) * dy2 * dp;
+    dgeo[5] += unclamped ? e * dal : S(0);
+  }
+  if (!touched) return false;
+  for (int q = 0; q < GRAD_GEOM; ++q) acc[q] = dgeo[q];
+  if constexpr (NF > 0)
+    for (int ch = 0; ch < NF; ++ch) acc[GRAD_GEOM + ch] = dfeat_reg[ch];
+  return true;
+}
+
+// backward_gaussian with F fixed at compile time for the feature counts of the training stages (3 + C + 5:
+// C = 0 in stage 1, 9 language latents in stage 2, 12 with instance features in stage 3), any F otherwise.
+template <typename S>
+inline bool backward_dispatch(int F, TileState<S>& ts, const S* g, const S* f, int kk, VF<S>* acc) {
+  switch (F) {
+    case 8: return backward_gaussian<S, 8>(F, ts, g, f, kk, acc);
+    case 17: return backward_gaussian<S, 17>(F, ts, g, f, kk, acc);
+    case 20: return backward_gaussian<S, 20>(F, ts, g, f, kk, acc);
+    default: return backward_gaussian<S, 0>(F, ts, g, f, kk, acc);
+  }
+}
+
 template <typename S>
 std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& cam, torch::TensorOptions fopt,
                                          const torch::Tensor& geom_t, const torch::Tensor& feats_t,
@@ -1177,16 +1278,16 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
     // Per-lane sums for one Gaussian: screen-space record (GRAD_GEOM), then features; the padding stays zero.
     std::vector<V> dacc(G, V{} + S(0));
-    V* dgeo = dacc.data();
-    V* dfeat = dacc.data() + GRAD_GEOM;
-    V T[TILE], Racc[TILE];
-    Mk last[TILE];
-    int row_last[TILE];
-    V px;
+    TileState<S> tile;
+    tile.gpix = gpix.data();
+    V *T = tile.T, *Racc = tile.Racc, &px = tile.px;
+    Mk* last = tile.last;
+    int* row_last = tile.row_last;
     for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
+      tile.y0 = y0, tile.tw = tw, tile.th = th;
       int max_last = 0;
       for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
       for (int r = 0; r < TILE; ++r) {
@@ -1231,55 +1332,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
           for (size_t b = 0; b < G * sizeof(S); b += 64) __builtin_prefetch(ga + b, 1);
         }
         const int64_t id = tile_ids[begin + kk];
-        const S* g = geom + GEOM * id;
-        const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
-        const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
-        const S* f = feats + static_cast<int64_t>(F) * id;
-        const V dx = px - mx;
-        const V dx2 = dx * dx;
-        const Mk kv = Mk{} + kk;
-        bool touched = false;
-        int r0, r1;
-        row_range(my - S(y0), g[6], th, r0, r1);
-        for (int r = r0; r < r1; ++r) {
-          if (kk >= row_last[r]) continue;
-          const S dy = S(y0 + r) + S(0.5) - my;
-          const S dy2 = dy * dy;
-          if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, px[0], px[tw - 1])) continue;
-          const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
-          const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
-          const V ae = op * e;
-          const V a = ae < S(ALPHA_MAX) ? ae : S(ALPHA_MAX);
-          const Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < last[r]);
-          if (!any_lane(ok)) continue;
-          if (!touched) {
-            touched = true;
-            std::fill(dacc.begin(), dacc.begin() + GRAD_GEOM + F, V{} + S(0));
-          }
-          const V inv_om = vrecip(S(1) - a);
-          const V Tb = ok ? T[r] * inv_om : T[r];  // transmittance in front of this Gaussian
-          const V aa = ok ? a : S(0);
-          const V wgt = aa * Tb;
-          // One pass over the features: g . f for this Gaussian, and d/d(feature) += weight * g.
-          const V* gpr = gpix.data() + r;
-          V gf = V{} + S(0);
-          for (int ch = 0; ch < F; ++ch) {
-            const V gp = gpr[ch * TILE];
-            gf += gp * f[ch];
-            dfeat[ch] += wgt * gp;
-          }
-          const V dal = ok ? Tb * gf - Racc[r] * inv_om : S(0);
-          Racc[r] += wgt * gf;
-          T[r] = Tb;
-          const Mk unclamped = ae <= S(ALPHA_MAX);
-          const V dp = unclamped ? aa * dal : S(0);  // d/d(power)
-          dgeo[0] += (A * dx + B * dy) * dp;
-          dgeo[1] += (Cc * dy + B * dx) * dp;
-          dgeo[2] += S(-0.5) * dx2 * dp;
-          dgeo[3] += -(dx * dy) * dp;
-          dgeo[4] += S(-0.5) * dy2 * dp;
-          dgeo[5] += unclamped ? e * dal : S(0);
-        }
+        const bool touched = backward_dispatch(F, tile, geom + GEOM * id, feats + static_cast<int64_t>(F) * id, kk, dacc.data());
         if (!touched) continue;
         S* out = gbuf + static_cast<size_t>(id) * G;
         const bool first = !seen[id];
