@@ -79,19 +79,23 @@ using VF = typename Lanes<S>::V;
 template <typename S>
 using VM = typename Lanes<S>::M;
 
-// exp for x in [POWER_FLOOR, 0]: 2^n * p(f), degree-6 polynomial for 2^f on [-0.5, 0.5] (relative error < 1e-7).
+// exp for x in [POWER_FLOOR, 0]: 2^n * p(f), p a degree-5 fit of 2^f on [-0.5, 0.5] (relative error < 3e-7 in
+// float). The scaling by 2^n is one vscalefps where AVX-512 has it, else built from the exponent bits.
 inline VF<float> vexp(VF<float> x) {
   const VF<float> t = x * 1.4426950408889634f;
   const VF<float> n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (no -ffast-math, so not folded)
   const VF<float> f = t - n;
-  VF<float> p = f * 1.4938427e-4f + 1.3392366e-3f;
-  p = p * f + 9.6198982e-3f;
-  p = p * f + 5.5503506e-2f;
-  p = p * f + 2.4022636e-1f;
-  p = p * f + 6.9314718e-1f;
-  p = p * f + 1.0f;
+  VF<float> p = f * 1.3276431e-3f + 9.6755410e-3f;
+  p = p * f + 5.5507135e-2f;
+  p = p * f + 2.4022120e-1f;
+  p = p * f + 6.9314694e-1f;
+  p = p * f + 1.0000001f;
+#if defined(__AVX512F__)
+  return reinterpret_cast<VF<float>>(_mm512_scalef_ps(reinterpret_cast<__m512>(p), reinterpret_cast<__m512>(n)));
+#else
   const VM<float> bits = (__builtin_convertvector(n, VM<float>) + 127) << 23;
   return p * (VF<float>)bits;
+#endif
 }
 inline VF<double> vexp(VF<double> x) {
   VF<double> r;
