@@ -2,15 +2,17 @@
 //
 // Mirrors langsurf/splat/_torch_impl.py (project, rasterize, _composite) and sh.py (eval_sh) step by step;
 // the semantics are documented in rasterize.py. Phases:
-//   1. project      16 Gaussians per step (one per lane of a GCC vector; double: one at a time, same code):
-//                   EWA projection, SH colour, normal, plane distance, tile rectangle
+//   1. project      per chunk of 1024 Gaussians, the input value checks (ValueProblem), then 16 Gaussians per
+//                   step (one per lane of a GCC vector; double: one at a time, same code): EWA projection,
+//                   SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
 //                   filled in depth order (parallel over bands of tile rows)
 //   3. rasterize    per 16x16 tile (parallel, dynamic): per-row lists of the Gaussians whose alpha >= 1/255
 //                   ellipse meets the row; a tile row (16 pixels) is one GCC vector, composited branch-free,
 //                   then its features blended in registers; images are planar [channels, H, W]
-//   backward: the same tiles back to front, per-thread gradient buffers (no atomics), then per Gaussian (16 per
-//   step) the backward of the projection, SH and geometry down to means, quats, scales, opacities, colours.
+//   backward: the same tiles back to front (per Gaussian, its feature sums in registers for the stages' F), the
+//   upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per Gaussian (16
+//   per step) the backward of the projection, SH and geometry down to means, quats, scales, opacities, colours.
 // Parallel phases run on a small sleeping thread pool (ThreadPool), not OpenMP.
 // Memory is O(pixels + Gaussians + Gaussian-tile pairs x 4 bytes).
 // Templated on float and double; the double path exists for gradcheck and exact comparisons in tests.
