@@ -146,7 +146,8 @@ template <typename S>
 inline bool row_hits_ellipse(S centre, S half2, S first, S last) {
   const S left = first - centre - S(1e-2), right = centre - last - S(1e-2);
   const S h2 = half2 * S(1.0002) + S(1e-4);
-  return !((left > 0 && left * left > h2) || (right > 0 && right * right > h2) || half2 < S(-1e-4));
+  // Bitwise, not short-circuit: one branch for the caller instead of three hard-to-predict ones.
+  return !(((left > 0) & (left * left > h2)) | ((right > 0) & (right * right > h2)) | (half2 < S(-1e-4)));
 }
 
 // Lane sums of 16 vectors at once: out[i] = sum of the lanes of v[i]. Four rounds of pairwise shuffles and
@@ -776,8 +777,9 @@ class RowLists {
       for (int r = r0; r < r1; ++r) {
         const S dy = S(y0 + r) + S(0.5) - my;
         // x-span of the ellipse A dx^2 + 2 B dx dy + C dy^2 <= k on this row
-        if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy * dy) * DoA2, first, lastx)) continue;
-        pos_[static_cast<size_t>(r) * cap_ + size_[r]++] = k;
+        // Written always, kept only if the row meets the ellipse: no branch to mispredict.
+        pos_[static_cast<size_t>(r) * cap_ + size_[r]] = k;
+        size_[r] += row_hits_ellipse(mx - BoA * dy, (ey2 - dy * dy) * DoA2, first, lastx);
       }
     }
   }
