@@ -6,7 +6,7 @@
 //                   step (one per lane of a GCC vector; double: one at a time, same code): EWA projection,
 //                   SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
-//                   filled in depth order (parallel over bands of tile rows)
+//                   filled in depth order (parallel over runs of the sorted Gaussians, each with its cursors)
 //   3. rasterize    per 16x16 tile (parallel, dynamic): per-row lists of the Gaussians whose alpha >= 1/255
 //                   ellipse meets the row; a tile row (16 pixels) is one GCC vector, composited branch-free,
 //                   then its features blended in registers; images are planar [channels, H, W]
@@ -673,6 +673,7 @@ struct Workspace {
   std::vector<int32_t> order_tmp, live_ids;
   std::vector<int32_t> rect;  // [N, 4] tile rectangle x0, y0, x1, y1
   std::vector<int32_t> rect_sorted;  // [live, 4] the same, in depth order
+  std::vector<int32_t> run_counts;  // [run][tile] binning: pairs of a run of depth-sorted Gaussians per tile
   std::vector<S> depth;
   std::vector<S> grads;  // per-thread backward gradient buffers [thread][N][G], valid where `seen`
   std::vector<uint8_t> seen;  // [thread][N]: this thread wrote Gaussian i's gradient row in this call
@@ -919,33 +920,51 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   }
   timer.lap("sort");
 
-  // Per-tile lists in depth order; each thread owns a band of tile rows.
-  auto offsets_t = torch::zeros({ntiles + 1}, iopt);
-  int32_t* offsets = offsets_t.data_ptr<int32_t>();
+  // Per-tile lists in depth order. The depth-sorted Gaussians are cut into runs; each run counts its pairs per
+  // tile, then writes them from its own cursor: a tile's runs follow each other in depth order, whichever thread
+  // takes which run.
   const int nlive = static_cast<int>(ids.size());
-  // Every band walks all live rectangles: copied once into depth order, they are read sequentially.
   ws.rect_sorted.resize(4 * static_cast<size_t>(nlive));
   for (int j = 0; j < nlive; ++j) std::memcpy(&ws.rect_sorted[4 * j], &ws.rect[4 * static_cast<size_t>(ids[j])], 16);
   const int32_t* rect = ws.rect_sorted.data();
-  const int64_t band = (cam.tiles_y + 2 * nthreads - 1) / (2 * nthreads);  // tile rows per work item
-  parallel_chunks(nthreads, cam.tiles_y, band, [&](int64_t r0, int64_t r1) {
-    for (int j = 0; j < nlive; ++j) {
+  const int runs = std::max(1, std::min(4 * nthreads, nlive / 2048));
+  ws.run_counts.assign(static_cast<size_t>(runs) * ntiles, 0);  // [run][tile]: pairs, then the run's cursor
+  auto run_range = [&](int64_t run, int& j0, int& j1) {
+    j0 = static_cast<int>(run * nlive / runs), j1 = static_cast<int>((run + 1) * nlive / runs);
+  };
+  parallel_items(nthreads, runs, [&](int, int64_t run) {
+    int32_t* count = ws.run_counts.data() + run * ntiles;
+    int j0, j1;
+    run_range(run, j0, j1);
+    for (int j = j0; j < j1; ++j) {
       const int32_t* rc = rect + 4 * j;
-      const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
-      for (int ty = y0; ty < y1; ++ty)
-        for (int tx = rc[0]; tx < rc[2]; ++tx) ++offsets[ty * cam.tiles_x + tx + 1];
+      for (int ty = rc[1]; ty < rc[3]; ++ty)
+        for (int tx = rc[0]; tx < rc[2]; ++tx) ++count[ty * cam.tiles_x + tx];
     }
   });
-  for (int tIdx = 0; tIdx < ntiles; ++tIdx) offsets[tIdx + 1] += offsets[tIdx];
-  auto tile_ids_t = torch::empty({offsets[ntiles]}, iopt);
+  auto offsets_t = torch::empty({ntiles + 1}, iopt);
+  int32_t* offsets = offsets_t.data_ptr<int32_t>();
+  int32_t total = 0;
+  for (int tIdx = 0; tIdx < ntiles; ++tIdx) {
+    offsets[tIdx] = total;
+    for (int run = 0; run < runs; ++run) {
+      int32_t& c = ws.run_counts[static_cast<size_t>(run) * ntiles + tIdx];
+      const int32_t n = c;
+      c = total;  // now the run's first slot in this tile's list
+      total += n;
+    }
+  }
+  offsets[ntiles] = total;
+  auto tile_ids_t = torch::empty({total}, iopt);
   int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
-  parallel_chunks(nthreads, cam.tiles_y, band, [&](int64_t r0, int64_t r1) {
-    std::vector<int32_t> cursor(offsets + r0 * cam.tiles_x, offsets + r1 * cam.tiles_x);
-    for (int j = 0; j < nlive; ++j) {
+  parallel_items(nthreads, runs, [&](int, int64_t run) {
+    int32_t* cursor = ws.run_counts.data() + run * ntiles;
+    int j0, j1;
+    run_range(run, j0, j1);
+    for (int j = j0; j < j1; ++j) {
       const int32_t* rc = rect + 4 * j;
-      const int y0 = std::max<int>(rc[1], r0), y1 = std::min<int>(rc[3], r1);
-      for (int ty = y0; ty < y1; ++ty)
-        for (int tx = rc[0]; tx < rc[2]; ++tx) tile_ids[cursor[(ty - r0) * cam.tiles_x + tx]++] = ids[j];
+      for (int ty = rc[1]; ty < rc[3]; ++ty)
+        for (int tx = rc[0]; tx < rc[2]; ++tx) tile_ids[cursor[ty * cam.tiles_x + tx]++] = ids[j];
     }
   });
   timer.lap("bin");
