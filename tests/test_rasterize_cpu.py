@@ -83,7 +83,8 @@ def compare_impls(params, camera, sh_degree, fwd_atol, grad_rtol, background=Non
 
 @pytest.mark.parametrize("sh_degree", [None, 0, 1, 2, 3])
 def test_cpu_matches_reference_float32(sh_degree) -> None:
-    params, cam = random_scene(400, seed=1, dtype=torch.float32, sh_degree=sh_degree, channels=5)
+    # 407: 25 whole 16-Gaussian steps (transposed loads and stores) and a partial one (gathers)
+    params, cam = random_scene(407, seed=1, dtype=torch.float32, sh_degree=sh_degree, channels=5)
     compare_impls(params, cam, sh_degree, fwd_atol=1e-4, grad_rtol=1e-3, background=torch.tensor([0.2, 0.5, 0.1]))
 
 

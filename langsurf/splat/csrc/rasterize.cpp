@@ -172,6 +172,30 @@ inline VF<S> transpose_sum(const VF<S>* v) {
   return __builtin_shuffle(c[0], c[1], lo4) + __builtin_shuffle(c[0], c[1], hi4);
 }
 
+// In place, v[c][l] <- v[l][c] for 16 vectors of 16 floats: four rounds, round k swapping bit k of the vector
+// index with bit k of the lane index (two-source shuffles, one instruction each on AVX-512).
+inline void transpose16(VF<float>* v) {
+  using Mk = VM<float>;
+  static_assert(TILE == 16, "the shuffle masks assume 16 lanes");
+  const Mk lo[4] = {{0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30},
+                    {0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29},
+                    {0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27},
+                    {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23}};
+  const Mk hi[4] = {{1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31},
+                    {2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31},
+                    {4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31},
+                    {8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31}};
+#pragma GCC unroll 4
+  for (int k = 0; k < 4; ++k)
+#pragma GCC unroll 16
+    for (int r = 0; r < 16; ++r) {
+      if (r & (1 << k)) continue;
+      const VF<float> a = v[r], b = v[r | (1 << k)];
+      v[r] = __builtin_shuffle(a, b, lo[k]);
+      v[r | (1 << k)] = __builtin_shuffle(a, b, hi[k]);
+    }
+}
+
 bool profiling() {
   static const bool on = [] {
     const char* v = std::getenv("LANGSURF_RASTER_PROFILE");
@@ -511,8 +535,20 @@ inline void gather_inputs(const Params<typename Num<T>::S>& P, int64_t i0, int n
   for (int r = 0; r < 3; ++r) in.s[r] = gather<T>(P.scales, i0, n, 3, r);
   in.op = gather<T>(P.opac, i0, n, 1, 0);
   if (P.sh_degree >= 0) {
-    const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
-    for (int k = 0; k < 3 * nb; ++k) in.co[k] = gather<T>(P.colors, i0, n, static_cast<int64_t>(P.K) * 3, k);
+    const int ncol = 3 * (P.sh_degree + 1) * (P.sh_degree + 1);
+    const int64_t stride = static_cast<int64_t>(P.K) * 3;
+    if constexpr (Num<T>::L == TILE) {
+      if (n == TILE && stride % TILE == 0) {  // 16 rows of whole vectors: load them and transpose (no gathers)
+        for (int c0 = 0; c0 < ncol; c0 += TILE) {
+          T block[TILE];
+          for (int l = 0; l < TILE; ++l) std::memcpy(&block[l], P.colors + (i0 + l) * stride + c0, sizeof(T));
+          transpose16(block);
+          for (int c = 0; c < TILE && c0 + c < 48; ++c) in.co[c0 + c] = block[c];
+        }
+        return;
+      }
+    }
+    for (int k = 0; k < ncol; ++k) in.co[k] = gather<T>(P.colors, i0, n, stride, k);
   }
 }
 
@@ -1431,11 +1467,25 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         project_one_backward(P, cam, in, o, gg, grgb, g(GRAD_GEOM + 3 + C), gnormal, g(GRAD_GEOM + 7 + C), gr);
       }
       const int ncoef = P.sh_degree >= 0 ? 3 * (P.sh_degree + 1) * (P.sh_degree + 1) : 3;
+      bool colors_done = false;  // dcolors rows of all 16 lanes written at once: transposed, not lane by lane
+      if constexpr (L == TILE) {
+        if (n == TILE && KC % TILE == 0) {
+          VM<float> keep;
+          for (int l = 0; l < L; ++l) keep[l] = has[l] && live_lane[l] ? -1 : 0;
+          for (int c0 = 0; c0 < KC; c0 += TILE) {
+            T block[TILE];
+            for (int c = 0; c < TILE; ++c) block[c] = any && c0 + c < ncoef ? sel(keep, gr.dco[c0 + c], T{} + S(0)) : T{} + S(0);
+            transpose16(block);
+            for (int l = 0; l < L; ++l) std::memcpy(dcolors + (i0 + l) * KC + c0, &block[l], sizeof(T));
+          }
+          colors_done = true;
+        }
+      }
       for (int l = 0; l < n; ++l) {
         const int64_t i = i0 + l;
         if (!has[l] || !live_lane[l]) {
-          zero(dmeans, i, 3), zero(dquats, i, 4), zero(dscales, i, 3), zero(dopac, i, 1), zero(dcolors, i, KC);
-          zero(dchan, i, C);
+          zero(dmeans, i, 3), zero(dquats, i, 4), zero(dscales, i, 3), zero(dopac, i, 1), zero(dchan, i, C);
+          if (!colors_done) zero(dcolors, i, KC);
           continue;
         }
         const S* sum = sums.data() + static_cast<size_t>(l) * G;
@@ -1444,6 +1494,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         for (int r = 0; r < 3; ++r) dmeans[3 * i + r] = lane(gr.dmean[r], l);
         for (int r = 0; r < 4; ++r) dquats[4 * i + r] = lane(gr.dquat[r], l);
         for (int r = 0; r < 3; ++r) dscales[3 * i + r] = lane(gr.dscale[r], l);
+        if (colors_done) continue;
         S* dco = dcolors + static_cast<int64_t>(KC) * i;
         for (int q = 0; q < ncoef; ++q) dco[q] = lane(gr.dco[q], l);
         std::fill(dco + ncoef, dco + KC, S(0));  // coefficients above the active degree
