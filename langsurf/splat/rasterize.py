@@ -89,7 +89,7 @@ def rasterize(
         background = means.new_zeros(3)
     name = _choose_backend(backend, means.device)
     if name != "cpu" or means.shape[0] == 0:  # the cpu kernel checks the values in its projection pass
-        check_values(value_problems(means, quats, scales, opacities, colors, channels, background))
+        check_values(_value_problems(means, quats, scales, opacities, colors, channels, background))
     if means.shape[0] == 0:
         return _empty(means, quats, scales, opacities, colors, camera, channels, background)
     if name == "torch":
@@ -140,7 +140,7 @@ def _validate(
     background: Tensor | None,
     sh_degree: int | None,
 ) -> None:
-    """Shapes, dtypes, devices and the camera; the Gaussians' values are `value_problems`' business."""
+    """Shapes, dtypes, devices and the camera; the Gaussians' values are `_value_problems`' business."""
     n = means.shape[0] if means.dim() == 2 else -1
     expected = {"means": (means, (n, 3)), "quats": (quats, (n, 4)), "scales": (scales, (n, 3)), "opacities": (opacities, (n,))}
     if sh_degree is None:
@@ -193,7 +193,7 @@ _VALUE_ERRORS = [
 ]
 
 
-def value_problems(
+def _value_problems(
     means: Tensor,
     quats: Tensor,
     scales: Tensor,
@@ -217,7 +217,7 @@ def value_problems(
 
 
 def check_values(bits: int) -> None:
-    """Raise LangsurfError for the first problem set in `bits` (from `value_problems` or the cpu kernel)."""
+    """Raise LangsurfError for the first problem set in `bits` (from `_value_problems` or the cpu kernel)."""
     for k, message in enumerate(_VALUE_ERRORS):
         if bits >> k & 1:
             raise LangsurfError(message)
