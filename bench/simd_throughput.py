@@ -29,7 +29,7 @@ static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t);
 /* 10 independent chains in 10 named registers (an array would live in memory: a store-to-load round trip per
    FMA). The empty volatile asm keeps each value in a register and every chain alive. */
 #define TEN(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7) X(8) X(9)
-#define BENCH(NAME, TYPE, CONSTRAINT, INIT, FMA, FIRST)                                      \
+#define BENCH(NAME, FIRST)                                                                  \
   {                                                                                        \
     TEN(DECL)                                                                              \
     double t0 = now();                                                                     \
@@ -45,14 +45,14 @@ int main(void) {
 #define DECL(k) float v##k = 1.0f + k * 1e-3f;
 #define STEP(k) v##k = __builtin_fmaf(v##k, 0.999999f, 1e-7f); __asm__ volatile("" : "+x"(v##k));
 #define SCALAR(v) (v)
-  BENCH("scalar", float, "+x", 0, 0, SCALAR)
+  BENCH("scalar", SCALAR)
 #undef DECL
 #undef STEP
 #if defined(__AVX2__) && defined(__FMA__)
 #define DECL(k) __m256 v##k = _mm256_set1_ps(1.0f + k * 1e-3f);
 #define STEP(k) v##k = _mm256_fmadd_ps(v##k, m8, c8); __asm__ volatile("" : "+x"(v##k));
   const __m256 m8 = _mm256_set1_ps(0.999999f), c8 = _mm256_set1_ps(1e-7f);
-  BENCH("256-bit", __m256, "+x", 0, 0, _mm256_cvtss_f32)
+  BENCH("256-bit", _mm256_cvtss_f32)
 #undef DECL
 #undef STEP
 #endif
@@ -60,7 +60,7 @@ int main(void) {
 #define DECL(k) __m512 v##k = _mm512_set1_ps(1.0f + k * 1e-3f);
 #define STEP(k) v##k = _mm512_fmadd_ps(v##k, m16, c16); __asm__ volatile("" : "+v"(v##k));
   const __m512 m16 = _mm512_set1_ps(0.999999f), c16 = _mm512_set1_ps(1e-7f);
-  BENCH("512-bit", __m512, "+v", 0, 0, _mm512_cvtss_f32)
+  BENCH("512-bit", _mm512_cvtss_f32)
 #endif
   return 0;
 }
