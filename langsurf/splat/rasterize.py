@@ -212,7 +212,8 @@ def _value_problems(
     bits = sum(1 << k for k, total in enumerate(values[: len(tensors)]) if not math.isfinite(total))
     if means.shape[0] > 0:
         smin, omin, omax, qmin = values[len(tensors) :]
-        bits |= (smin < 0) << 7 | (omin < 0 or omax > 1) << 8 | (qmin == 0) << 9
+        k = len(_INPUTS)  # the bits after the non-finite ones, in _VALUE_ERRORS' order
+        bits |= (smin < 0) << k | (omin < 0 or omax > 1) << (k + 1) | (qmin == 0) << (k + 2)
     return bits
 
 
