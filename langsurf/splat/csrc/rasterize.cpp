@@ -52,8 +52,11 @@ constexpr int GRAD_GEOM = 6;  // per-Gaussian screen-space gradient: mx, my, A, 
 constexpr double ALPHA_MIN = 1.0 / 255.0;
 constexpr double ALPHA_MAX = 0.99;
 constexpr double T_MIN = 1e-4;
+constexpr double P_FLOOR = 1e-20;  // far below T_MIN, far above the denormals
 constexpr double DILATION = 0.3;
-constexpr double POWER_FLOOR = -30.0;  // exp argument clamp: alpha below it is < 1/255 anyway; avoids denormals
+constexpr double LOG2E = 1.4426950408889634;
+// Floor of the exponent in base 2 (e^-30): alpha below it is < 1/255 anyway, and clamping avoids denormals.
+constexpr double EXP2_FLOOR = -30.0 * LOG2E;
 
 constexpr double SH_C0 = 0.28209479177387814;
 constexpr double SH_C1 = 0.4886025119029199;
@@ -81,10 +84,9 @@ using VF = typename Lanes<S>::V;
 template <typename S>
 using VM = typename Lanes<S>::M;
 
-// exp for x in [POWER_FLOOR, 0]: 2^n * p(f), p a degree-5 fit of 2^f on [-0.5, 0.5] (relative error < 3e-7 in
+// 2^t for t in [EXP2_FLOOR, 0]: 2^n * p(f), p a degree-5 fit of 2^f on [-0.5, 0.5] (relative error < 3e-7 in
 // float). The scaling by 2^n is one vscalefps where AVX-512 has it, else built from the exponent bits.
-inline VF<float> vexp(VF<float> x) {
-  const VF<float> t = x * 1.4426950408889634f;
+inline VF<float> vexp2(VF<float> t) {
   const VF<float> n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (no -ffast-math, so not folded)
   const VF<float> f = t - n;
   VF<float> p = f * 1.3276431e-3f + 9.6755410e-3f;
@@ -99,11 +101,29 @@ inline VF<float> vexp(VF<float> x) {
   return p * (VF<float>)bits;
 #endif
 }
-inline VF<double> vexp(VF<double> x) {
+inline VF<double> vexp2(VF<double> t) {
   VF<double> r;
-  for (int l = 0; l < TILE; ++l) r[l] = std::exp(x[l]);
+  for (int l = 0; l < TILE; ++l) r[l] = std::exp2(t[l]);
   return r;
 }
+
+// A Gaussian's exponent in base 2, log2(e) * power = qa dx^2 + qb dx dy + qc dy^2 with (dx, dy) = pixel - mean,
+// evaluated on a row as (qa dx + b) dx + c, b and c from the row's dy: per pixel two FMAs. The forward and the
+// backward both evaluate it through this, so both see the same alphas.
+template <typename S>
+struct Quadratic {
+  S qa, qb, qc;
+  static Quadratic of_conic(S A, S B, S Cc) { return {S(-0.5 * LOG2E) * A, S(-LOG2E) * B, S(-0.5 * LOG2E) * Cc}; }
+  template <typename T>  // one row (S) or one row per lane (VF<S>)
+  T row_b(T dy) const {
+    return qb * dy;
+  }
+  template <typename T>
+  T row_c(T dy) const {
+    return qc * (dy * dy);
+  }
+  VF<S> eval(const VF<S>& dx, S b, S c) const { return (qa * dx + b) * dx + c; }
+};
 
 // 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), where the target has
 // it; a division takes the divider ~8 cycles per vector, and the backward does one per Gaussian per row.
@@ -142,12 +162,13 @@ inline void row_range(S cy, S ey, int th, int& r0, int& r1) {
 
 // Does the row segment [first, last] of pixel centres meet the ellipse's chord on this row, which has this centre
 // and squared half-width? Conservative (a small margin), so only rows without any alpha >= 1/255 are skipped.
-template <typename S>
-inline bool row_hits_ellipse(S centre, S half2, S first, S last) {
-  const S left = first - centre - S(1e-2), right = centre - last - S(1e-2);
-  const S h2 = half2 * S(1.0002) + S(1e-4);
+// T is S (one row) or VF<S> (one row per lane); the result is a bool or a mask.
+template <typename S, typename T>
+inline auto row_hits_ellipse(T centre, T half2, S first, S last) {
+  const T left = first - centre - S(1e-2), right = centre - last - S(1e-2);
+  const T h2 = half2 * S(1.0002) + S(1e-4);
   // Bitwise, not short-circuit: one branch for the caller instead of three hard-to-predict ones.
-  return !(((left > 0) & (left * left > h2)) | ((right > 0) & (right * right > h2)) | (half2 < S(-1e-4)));
+  return !(((left > S(0)) & (left * left > h2)) | ((right > S(0)) & (right * right > h2)) | (half2 < S(-1e-4)));
 }
 
 // Lane sums of 16 vectors at once: out[i] = sum of the lanes of v[i]. Four rounds of pairwise shuffles and
@@ -786,19 +807,40 @@ struct GradImage {
   }
 };
 
+// Makes v at least n long. Per-tile buffers only grow: resizing down and up again would zero-fill them per tile.
+template <typename Vec>
+inline void grow(Vec& v, size_t n) {
+  if (v.size() < n) v.resize(n);
+}
+
+// A Gaussian as one tile's compositing reads it, in a contiguous per-tile array.
+template <typename S>
+struct TileGaussian {
+  S mx, op;
+  Quadratic<S> q;
+  int32_t id;
+};
+
 // Per-row lists of one tile: for each of its 16 rows, the positions (in the tile's depth-ordered list) of the
-// Gaussians whose alpha >= 1/255 ellipse meets that row's pixel centres, in depth order.
+// Gaussians whose alpha >= 1/255 ellipse meets that row's pixel centres, in depth order; and the Gaussians'
+// records in list order.
+template <typename S>
 class RowLists {
  public:
   // Also prefetches each Gaussian's feature record (F values), which the tile reads after the lists are built:
   // the records are scattered over memory, and waiting for them was a fifth of the forward's time.
-  template <typename S>
   void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, int x0, int y0, int tw, int th) {
-    cap_ = count;
-    pos_.resize(static_cast<size_t>(TILE) * std::max(count, 1));
-    std::fill(size_, size_ + TILE, 0);
+    using V = VF<S>;
+    using Mk = VM<S>;
+    cap_ = std::max(count, 1);
+    grow(pos_, static_cast<size_t>(TILE) * cap_);
+    grow(gauss_, static_cast<size_t>(cap_));
+    grow(row_bc_, static_cast<size_t>(cap_) * 2 * TILE);
     const S first = S(x0) + S(0.5), lastx = S(x0 + tw - 1) + S(0.5);
+    V rowv, centre_y;  // lane r: row r, and its pixel centre
+    for (int r = 0; r < TILE; ++r) rowv[r] = S(r), centre_y[r] = S(y0 + r) + S(0.5);
     const int64_t feat_bytes = static_cast<int64_t>(F) * sizeof(S);
+    Mk size = Mk{} + 0;
     for (int k = 0; k < count; ++k) {
       if (k + 8 < count) {
         __builtin_prefetch(geom + GEOM * static_cast<int64_t>(ids[k + 8]));
@@ -807,24 +849,34 @@ class RowLists {
         __builtin_prefetch(f + feat_bytes - 1);
       }
       const S* g = geom + GEOM * static_cast<int64_t>(ids[k]);
-      const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey2 = g[7];
-      const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
-      int r0, r1;
-      row_range(my - S(y0), g[6], th, r0, r1);
-      for (int r = r0; r < r1; ++r) {
-        const S dy = S(y0 + r) + S(0.5) - my;
-        // x-span of the ellipse A dx^2 + 2 B dx dy + C dy^2 <= k on this row
-        // Written always, kept only if the row meets the ellipse: no branch to mispredict.
-        pos_[static_cast<size_t>(r) * cap_ + size_[r]] = k;
-        size_[r] += row_hits_ellipse(mx - BoA * dy, (ey2 - dy * dy) * DoA2, first, lastx);
-      }
+      const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey = g[6], ey2 = g[7];
+      const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
+      gauss_[k] = {mx, g[5], quad, ids[k]};
+      // All 16 rows at once (one per lane): their coefficients of the exponent, and which rows are within ey of
+      // the centre and have a chord that meets the tile.
+      const S cy = my - S(y0);
+      const V dy = centre_y - my;
+      const V b = quad.row_b(dy), c = quad.row_c(dy);
+      std::memcpy(row_bc_.data() + static_cast<size_t>(k) * 2 * TILE, &b, sizeof(V));
+      std::memcpy(row_bc_.data() + (static_cast<size_t>(k) * 2 + 1) * TILE, &c, sizeof(V));
+      const Mk hit = (rowv >= cy - ey - S(0.5)) & (rowv <= cy + ey - S(0.5)) & (rowv < S(th)) &
+                     row_hits_ellipse(mx - (B / A) * dy, (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A)), first, lastx);
+      // Written to every row, kept only where it hits: no branch to mispredict.
+      for (int r = 0; r < TILE; ++r) pos_[static_cast<size_t>(r) * cap_ + size[r]] = k;
+      size -= hit;  // a hit is -1
     }
+    for (int r = 0; r < TILE; ++r) size_[r] = static_cast<int>(size[r]);
   }
   const int32_t* row(int r) const { return pos_.data() + static_cast<size_t>(r) * cap_; }
   int size(int r) const { return size_[r]; }
+  const TileGaussian<S>& gaussian(int k) const { return gauss_[k]; }
+  S row_b(int k, int r) const { return row_bc_[static_cast<size_t>(k) * 2 * TILE + r]; }
+  S row_c(int k, int r) const { return row_bc_[(static_cast<size_t>(k) * 2 + 1) * TILE + r]; }
 
  private:
   std::vector<int32_t> pos_;  // [TILE][cap_]
+  std::vector<TileGaussian<S>> gauss_;  // [cap_]
+  std::vector<S> row_bc_;  // [cap_][2][TILE] Quadratic's b and c of each Gaussian on each row
   int size_[TILE] = {};
   int cap_ = 0;
 };
@@ -1025,7 +1077,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   pool().run(nthreads, [&](int) {
     using V = VF<S>;
     using Mk = VM<S>;
-    RowLists rows;
+    RowLists<S> rows;
     std::vector<V> wbuf;  // [entries of one row] blending weight of each contributing Gaussian, per pixel
     std::vector<int32_t> wid;  // [entries of one row] its id
     std::vector<V> acc(F);  // [F] blended features of one row
@@ -1039,38 +1091,35 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
       for (int l = 0; l < TILE; ++l) in_tile[l] = l < tw ? -1 : 0;
       const int begin = offsets[tIdx], count = offsets[tIdx + 1] - begin;
       rows.build(geom, feats, F, tile_ids + begin, count, x0, y0, tw, th);
-      wbuf.resize(count);
-      wid.resize(count);
+      grow(wbuf, count);
+      grow(wid, count);
       for (int r = 0; r < th; ++r) {
-        const S py = S(y0 + r) + S(0.5);
         V T = V{} + S(1);
-        Mk act = in_tile, last = Mk{} + 0;
+        Mk last = Mk{} + 0;
         int n = 0;
         const int32_t* list = rows.row(r);
         const int m = rows.size(r);
+        // P is the product of (1 - alpha) over the Gaussians so far, T the transmittance: a pixel composites
+        // Gaussian j iff P after it is still >= T_MIN. P never grows (each factor is <= 1), so a pixel that stops
+        // stays stopped, and the only chain from one Gaussian to the next is one multiply. Below T_MIN its value
+        // no longer matters; the floor keeps it out of the denormals.
+        V P = V{} + S(1);
         for (int j = 0; j < m; ++j) {
-          if ((j & 7) == 7 && !any_lane(act)) break;  // early termination: every pixel of the row is done
-          if (j + 4 < m) __builtin_prefetch(geom + GEOM * static_cast<int64_t>(tile_ids[begin + list[j + 4]]));
-          const int pos = list[j];
-          const int32_t id = tile_ids[begin + pos];
-          const S* g = geom + GEOM * static_cast<int64_t>(id);
-          const S A = g[2], B = g[3], Cc = g[4], op = g[5];
-          const S dy = py - g[1];
-          const V dx = px - g[0];
-          const V power = S(-0.5) * (A * dx * dx + Cc * (dy * dy)) - (B * dy) * dx;
-          const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
-          V a = op * e;
+          if ((j & 7) == 0 && !any_lane(in_tile & (P >= S(T_MIN)))) break;  // every pixel of the row is done
+          const int k = list[j];
+          const TileGaussian<S>& e = rows.gaussian(k);
+          const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
+          V a = e.op * vexp2(t > S(EXP2_FLOOR) ? t : S(EXP2_FLOOR));
           a = a < S(ALPHA_MAX) ? a : S(ALPHA_MAX);
-          Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & act;
-          const V Tn = T * (S(1) - a);
-          const Mk stop = ok & (Tn < S(T_MIN));
-          ok &= ~stop;
-          act &= ~stop;
-          if (!any_lane(ok)) continue;
-          wbuf[n] = ok ? a * T : S(0);
-          wid[n++] = id;
-          T = ok ? Tn : T;
-          last = ok ? Mk{} + (pos + 1) : last;
+          const Mk counts = (t <= S(0)) & (a >= S(ALPHA_MIN));
+          V Pn = counts ? P * (S(1) - a) : P;
+          const Mk ok = counts & (Pn >= S(T_MIN)) & in_tile;
+          wbuf[n] = ok ? a * P : S(0);
+          wid[n] = e.id;
+          n += any_lane(ok);
+          T = ok ? Pn : T;
+          last = ok ? Mk{} + (k + 1) : last;
+          P = Pn > S(P_FLOOR) ? Pn : S(P_FLOOR);
         }
         blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
         const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
@@ -1228,6 +1277,7 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   const int F = NF > 0 ? NF : F_any;
   const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
   const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
+  const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
   const V dx = ts.px - mx;
   const V dx2 = dx * dx;
   const Mk kv = Mk{} + kk;
@@ -1242,11 +1292,11 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     const S dy = S(ts.y0 + r) + S(0.5) - my;
     const S dy2 = dy * dy;
     if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, ts.px[0], ts.px[ts.tw - 1])) continue;
-    const V power = S(-0.5) * (A * dx2 + Cc * dy2) - (B * dy) * dx;
-    const V e = vexp(power > S(POWER_FLOOR) ? power : S(POWER_FLOOR));
+    const V t = quad.eval(dx, quad.row_b(dy), quad.row_c(dy));
+    const V e = vexp2(t > S(EXP2_FLOOR) ? t : S(EXP2_FLOOR));
     const V ae = op * e;
     const V a = ae < S(ALPHA_MAX) ? ae : S(ALPHA_MAX);
-    const Mk ok = (power <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < ts.last[r]);
+    const Mk ok = (t <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < ts.last[r]);
     if (!any_lane(ok)) continue;
     if (!touched) {
       touched = true;
