@@ -152,12 +152,15 @@ inline bool any_lane(V m) {
   return any != 0;
 }
 
-// Rows [r0, r1) of a tile whose pixel centres (r + 0.5) lie within ey of the Gaussian's centre row cy.
-template <typename S>
-inline void row_range(S cy, S ey, int th, int& r0, int& r1) {
-  const S lo = std::ceil(cy - ey - S(0.5)), hi = std::floor(cy + ey - S(0.5)) + 1;
-  r0 = lo > 0 ? (lo < S(th) ? static_cast<int>(lo) : th) : 0;
-  r1 = hi > 0 ? (hi < S(th) ? static_cast<int>(hi) : th) : 0;
+// Bit l set iff lane l of the mask is set.
+template <typename M>
+inline uint32_t lane_bits(M m) {
+#if defined(__AVX512F__)
+  if constexpr (sizeof(M) == 64 && sizeof(m[0]) == 4) return _mm512_movepi32_mask(reinterpret_cast<__m512i>(m));
+#endif
+  uint32_t bits = 0;
+  for (int l = 0; l < TILE; ++l) bits |= static_cast<uint32_t>(m[l] != 0) << l;
+  return bits;
 }
 
 // Does the row segment [first, last] of pixel centres meet the ellipse's chord on this row, which has this centre
@@ -169,6 +172,17 @@ inline auto row_hits_ellipse(T centre, T half2, S first, S last) {
   const T h2 = half2 * S(1.0002) + S(1e-4);
   // Bitwise, not short-circuit: one branch for the caller instead of three hard-to-predict ones.
   return !(((left > S(0)) & (left * left > h2)) | ((right > S(0)) & (right * right > h2)) | (half2 < S(-1e-4)));
+}
+
+// Which of a tile's 16 rows (one per lane: row index rowv, pixel centre y centre_y) lie within ey of the centre of
+// the Gaussian g (a GEOM record) and have a chord of its ellipse that meets the pixel centres first..last.
+template <typename S>
+inline VM<S> rows_hit(const S* g, const VF<S>& rowv, const VF<S>& centre_y, int y0, S first, S last) {
+  const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey = g[6], ey2 = g[7];
+  const S cy = my - S(y0);
+  const VF<S> dy = centre_y - my;
+  return (rowv >= cy - ey - S(0.5)) & (rowv <= cy + ey - S(0.5)) &
+         row_hits_ellipse(mx - (B / A) * dy, (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A)), first, last);
 }
 
 // Lane sums of 16 vectors at once: out[i] = sum of the lanes of v[i]. Four rounds of pairwise shuffles and
@@ -849,18 +863,14 @@ class RowLists {
         __builtin_prefetch(f + feat_bytes - 1);
       }
       const S* g = geom + GEOM * static_cast<int64_t>(ids[k]);
-      const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey = g[6], ey2 = g[7];
-      const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
-      gauss_[k] = {mx, g[5], quad, ids[k]};
-      // All 16 rows at once (one per lane): their coefficients of the exponent, and which rows are within ey of
-      // the centre and have a chord that meets the tile.
-      const S cy = my - S(y0);
-      const V dy = centre_y - my;
+      const Quadratic<S> quad = Quadratic<S>::of_conic(g[2], g[3], g[4]);
+      gauss_[k] = {g[0], g[5], quad, ids[k]};
+      // All 16 rows at once (one per lane): their coefficients of the exponent, and which rows it meets.
+      const V dy = centre_y - g[1];
       const V b = quad.row_b(dy), c = quad.row_c(dy);
       std::memcpy(row_bc_.data() + static_cast<size_t>(k) * 2 * TILE, &b, sizeof(V));
       std::memcpy(row_bc_.data() + (static_cast<size_t>(k) * 2 + 1) * TILE, &c, sizeof(V));
-      const Mk hit = (rowv >= cy - ey - S(0.5)) & (rowv <= cy + ey - S(0.5)) & (rowv < S(th)) &
-                     row_hits_ellipse(mx - (B / A) * dy, (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A)), first, lastx);
+      const Mk hit = rows_hit(g, rowv, centre_y, y0, first, lastx) & (rowv < S(th));
       // Written to every row, kept only where it hits: no branch to mispredict.
       for (int r = 0; r < TILE; ++r) pos_[static_cast<size_t>(r) * cap_ + size[r]] = k;
       size -= hit;  // a hit is -1
@@ -1261,62 +1271,57 @@ template <typename S>
 struct TileState {
   VF<S> T[TILE], Racc[TILE], px;
   VM<S> last[TILE];
-  int row_last[TILE];  // max of last over the row
+  VM<S> row_last;  // lane r: max of last over row r
+  VF<S> rowv, centre_y;  // lane r: r, and the pixel centre y of row r
   const VF<S>* gpix;  // [F][TILE] upstream gradient of each feature, per row
-  int y0, tw, th;
+  int y0, tw;
 };
 
 // The backward of one Gaussian (position kk in the tile's list) over the tile's rows: updates T and Racc, and
 // fills acc with its per-lane gradient sums (GRAD_GEOM screen-space terms, then the F features). Returns false
-// if it contributed to no pixel (acc is then untouched). NF > 0 fixes F at compile time, so the F feature
-// accumulators live in registers across the rows; NF = 0 keeps them in acc (any F).
+// if it contributed to no pixel (acc is then untouched). NF > 0 fixes F at compile time (unrolled loops).
 template <typename S, int NF>
 inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* f, int kk, VF<S>* acc) {
   using V = VF<S>;
   using Mk = VM<S>;
   const int F = NF > 0 ? NF : F_any;
-  const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5], ey2 = g[7];
-  const S BoA = B / A, DoA2 = (A * Cc - B * B) / (A * A);
+  const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5];
   const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
   const V dx = ts.px - mx;
   const V dx2 = dx * dx;
   const Mk kv = Mk{} + kk;
-  bool touched = false;
   V dgeo[GRAD_GEOM];
-  V dfeat_reg[NF > 0 ? NF : 1];
-  V* dfeat = NF > 0 ? dfeat_reg : acc + GRAD_GEOM;
-  int r0, r1;
-  row_range(my - S(ts.y0), g[6], ts.th, r0, r1);
-  for (int r = r0; r < r1; ++r) {
-    if (kk >= ts.row_last[r]) continue;
+  for (int q = 0; q < GRAD_GEOM; ++q) dgeo[q] = V{} + S(0);
+  // The rows it contributes to and its blending weight on each: the feature gradients are summed from them
+  // after the rows, one channel at a time (F accumulators live through the rows would not fit in registers).
+  int used_rows[TILE];
+  V row_weight[TILE];
+  int nused = 0;
+  // The rows it meets that have a pixel it may have contributed to, found for all 16 rows at once.
+  for (uint32_t rows = lane_bits(rows_hit(g, ts.rowv, ts.centre_y, ts.y0, ts.px[0], ts.px[ts.tw - 1]) &
+                                 (Mk{} + kk < ts.row_last));
+       rows != 0; rows &= rows - 1) {
+    const int r = __builtin_ctz(rows);
     const S dy = S(ts.y0 + r) + S(0.5) - my;
     const S dy2 = dy * dy;
-    if (!row_hits_ellipse(mx - BoA * dy, (ey2 - dy2) * DoA2, ts.px[0], ts.px[ts.tw - 1])) continue;
     const V t = quad.eval(dx, quad.row_b(dy), quad.row_c(dy));
     const V e = vexp2(t > S(EXP2_FLOOR) ? t : S(EXP2_FLOOR));
     const V ae = op * e;
     const V a = ae < S(ALPHA_MAX) ? ae : S(ALPHA_MAX);
     const Mk ok = (t <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < ts.last[r]);
     if (!any_lane(ok)) continue;
-    if (!touched) {
-      touched = true;
-      for (int q = 0; q < GRAD_GEOM; ++q) dgeo[q] = V{} + S(0);
-#pragma GCC unroll 32
-      for (int ch = 0; ch < F; ++ch) dfeat[ch] = V{} + S(0);
-    }
     const V inv_om = vrecip(S(1) - a);
     const V Tb = ok ? ts.T[r] * inv_om : ts.T[r];  // transmittance in front of this Gaussian
     const V aa = ok ? a : S(0);
     const V wgt = aa * Tb;
-    // One pass over the features: g . f for this Gaussian, and d/d(feature) += weight * g.
+    used_rows[nused] = r;
+    row_weight[nused++] = wgt;
+    // g . f for this Gaussian, in four partial sums: one chain of F dependent FMAs would take F x 4 cycles.
     const V* gpr = ts.gpix + r;
-    V gf = V{} + S(0);
+    V gf4[4] = {V{} + S(0), V{} + S(0), V{} + S(0), V{} + S(0)};
 #pragma GCC unroll 32
-    for (int ch = 0; ch < F; ++ch) {
-      const V gp = gpr[ch * TILE];
-      gf += gp * f[ch];
-      dfeat[ch] += wgt * gp;
-    }
+    for (int ch = 0; ch < F; ++ch) gf4[ch & 3] += gpr[ch * TILE] * f[ch];
+    const V gf = (gf4[0] + gf4[1]) + (gf4[2] + gf4[3]);
     const V dal = ok ? Tb * gf - ts.Racc[r] * inv_om : S(0);
     ts.Racc[r] += wgt * gf;
     ts.T[r] = Tb;
@@ -1329,10 +1334,14 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     dgeo[4] += S(-0.5) * dy2 * dp;
     dgeo[5] += unclamped ? e * dal : S(0);
   }
-  if (!touched) return false;
+  if (nused == 0) return false;
   for (int q = 0; q < GRAD_GEOM; ++q) acc[q] = dgeo[q];
-  if constexpr (NF > 0)
-    for (int ch = 0; ch < NF; ++ch) acc[GRAD_GEOM + ch] = dfeat_reg[ch];
+  for (int ch = 0; ch < F; ++ch) {  // d/d(feature) = sum over its pixels of weight x upstream gradient
+    const V* gpc = ts.gpix + ch * TILE;
+    V s = V{} + S(0);
+    for (int i = 0; i < nused; ++i) s += row_weight[i] * gpc[used_rows[i]];
+    acc[GRAD_GEOM + ch] = s;
+  }
   return true;
 }
 
@@ -1395,13 +1404,14 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     tile.gpix = gpix.data();
     V *T = tile.T, *Racc = tile.Racc, &px = tile.px;
     Mk* last = tile.last;
-    int* row_last = tile.row_last;
+    for (int r = 0; r < TILE; ++r) tile.rowv[r] = S(r);
     for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
-      tile.y0 = y0, tile.tw = tw, tile.th = th;
-      int max_last = 0;
+      tile.y0 = y0, tile.tw = tw;
+      for (int r = 0; r < TILE; ++r) tile.centre_y[r] = S(y0 + r) + S(0.5);
+      int row_last[TILE];
       for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
       for (int r = 0; r < TILE; ++r) {
         // Lanes outside the image stay inert: T = 1, last = 0 (no Gaussian counts), zero upstream gradient.
@@ -1431,6 +1441,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         if (g_alpha) g_alpha.load(gbg, 0, y, x0, tw), gbg = -gbg;
         for (int ch = 0; ch < 3; ++ch) gbg += gp[ch * TILE] * bg[ch];
         Racc[r] = T[r] * gbg;
+      }
+      int max_last = 0;
+      for (int r = 0; r < TILE; ++r) {
+        tile.row_last[r] = row_last[r];
         max_last = std::max(max_last, row_last[r]);
       }
       const int begin = offsets[tIdx];
