@@ -7,14 +7,17 @@
 //                   SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
 //                   filled in depth order (parallel over runs of the sorted Gaussians, each with its cursors)
-//   3. rasterize    per 16x16 tile (parallel, dynamic): per-row lists of the Gaussians whose alpha >= 1/255
-//                   ellipse meets the row; a tile row (16 pixels) is one GCC vector, composited branch-free,
-//                   then its features blended in registers; images are planar [channels, H, W]
-//   backward: the same tiles back to front (per Gaussian, its feature sums in registers for the stages' F), the
-//   upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per Gaussian (16
-//   per step) the backward of the projection, SH and geometry down to means, quats, scales, opacities, colours.
+//   3. rasterize    per 16x16 tile (parallel, dynamic): the tile's Gaussians copied into a contiguous array
+//                   with their exponent's per-row coefficients, and per-row lists of those whose alpha >= 1/255
+//                   ellipse meets the row (all 16 rows tested at once, rows_hit); a tile row (16 pixels) is one
+//                   GCC vector, composited branch-free, then its features blended in registers; images are
+//                   planar [channels, H, W]
+//   backward: the same tiles back to front (per Gaussian, the rows it meets found at once, its gradient sums in
+//   registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
+//   Gaussian (16 per step) the backward of the projection, SH and geometry down to means, quats, scales,
+//   opacities, colours.
 // Parallel phases run on a small sleeping thread pool (ThreadPool), not OpenMP.
-// Memory is O(pixels + Gaussians + Gaussian-tile pairs x 4 bytes).
+// Memory is O(pixels + Gaussians + Gaussian-tile pairs x 4 bytes), plus per thread O(one tile's Gaussians).
 // Templated on float and double; the double path exists for gradcheck and exact comparisons in tests.
 // Set LANGSURF_RASTER_PROFILE=1 to print per-phase times to stderr.
 
