@@ -1291,10 +1291,11 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5];
   const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
   const V dx = ts.px - mx;
-  const V dx2 = dx * dx;
   const Mk kv = Mk{} + kk;
-  V dgeo[GRAD_GEOM];
-  for (int q = 0; q < GRAD_GEOM; ++q) dgeo[q] = V{} + S(0);
+  // Per-lane sums over the rows of dp times dx, dy, dx^2, dx dy, dy^2 (dp = d/d(power)), and of e dalpha: the
+  // screen-space gradients follow from them once per Gaussian.
+  const V zero = V{} + S(0);
+  V sum_x = zero, sum_y = zero, sum_xx = zero, sum_xy = zero, sum_yy = zero, sum_op = zero;
   // The rows it contributes to and its blending weight on each: the feature gradients are summed from them
   // after the rows, one channel at a time (F accumulators live through the rows would not fit in registers).
   int used_rows[TILE];
@@ -1330,15 +1331,22 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     ts.T[r] = Tb;
     const Mk unclamped = ae <= S(ALPHA_MAX);
     const V dp = unclamped ? aa * dal : S(0);  // d/d(power)
-    dgeo[0] += (A * dx + B * dy) * dp;
-    dgeo[1] += (Cc * dy + B * dx) * dp;
-    dgeo[2] += S(-0.5) * dx2 * dp;
-    dgeo[3] += -(dx * dy) * dp;
-    dgeo[4] += S(-0.5) * dy2 * dp;
-    dgeo[5] += unclamped ? e * dal : S(0);
+    const V xdp = dx * dp;
+    sum_x += xdp;
+    sum_xx += dx * xdp;
+    sum_xy += dy * xdp;
+    sum_y += dy * dp;
+    sum_yy += dy2 * dp;
+    sum_op += unclamped ? e * dal : S(0);
   }
   if (nused == 0) return false;
-  for (int q = 0; q < GRAD_GEOM; ++q) acc[q] = dgeo[q];
+  // power = -(A dx^2 + C dy^2) / 2 - B dx dy, dx = px - mx, dy = py - my
+  acc[0] = A * sum_x + B * sum_y;
+  acc[1] = Cc * sum_y + B * sum_x;
+  acc[2] = S(-0.5) * sum_xx;
+  acc[3] = -sum_xy;
+  acc[4] = S(-0.5) * sum_yy;
+  acc[5] = sum_op;
   for (int ch = 0; ch < F; ++ch) {  // d/d(feature) = sum over its pixels of weight x upstream gradient
     const V* gpc = ts.gpix + ch * TILE;
     V s = V{} + S(0);
