@@ -90,7 +90,12 @@ using VM = typename Lanes<S>::M;
 // 2^t for t in [EXP2_FLOOR, 0]: 2^n * p(f), p a degree-5 fit of 2^f on [-0.5, 0.5] (relative error < 3e-7 in
 // float). The scaling by 2^n is one vscalefps where AVX-512 has it, else built from the exponent bits.
 inline VF<float> vexp2(VF<float> t) {
+#if defined(__AVX512F__)
+  const VF<float> n = reinterpret_cast<VF<float>>(
+      _mm512_roundscale_ps(reinterpret_cast<__m512>(t), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+#else
   const VF<float> n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (no -ffast-math, so not folded)
+#endif
   const VF<float> f = t - n;
   VF<float> p = f * 1.3276431e-3f + 9.6755410e-3f;
   p = p * f + 5.5507135e-2f;
@@ -127,6 +132,25 @@ struct Quadratic {
   }
   VF<S> eval(const VF<S>& dx, S b, S c) const { return (qa * dx + b) * dx + c; }
 };
+
+// Lane-wise max and min of finite values (and a scalar): one instruction where AVX-512 has it; the portable
+// select is two (compare, blend), since without -ffast-math it must also order NaNs.
+template <typename S>
+inline VF<S> vmax(VF<S> a, S b) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<S, float>)
+    return reinterpret_cast<VF<float>>(_mm512_max_ps(reinterpret_cast<__m512>(a), _mm512_set1_ps(b)));
+#endif
+  return a > b ? a : VF<S>{} + b;
+}
+template <typename S>
+inline VF<S> vmin(VF<S> a, S b) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<S, float>)
+    return reinterpret_cast<VF<float>>(_mm512_min_ps(reinterpret_cast<__m512>(a), _mm512_set1_ps(b)));
+#endif
+  return a < b ? a : VF<S>{} + b;
+}
 
 // 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), where the target has
 // it; a division takes the divider ~8 cycles per vector, and the backward does one per Gaussian per row.
@@ -1122,8 +1146,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
           const int k = list[j];
           const TileGaussian<S>& e = rows.gaussian(k);
           const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
-          V a = e.op * vexp2(t > S(EXP2_FLOOR) ? t : S(EXP2_FLOOR));
-          a = a < S(ALPHA_MAX) ? a : S(ALPHA_MAX);
+          const V a = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
           const Mk counts = (t <= S(0)) & (a >= S(ALPHA_MIN));
           V Pn = counts ? P * (S(1) - a) : P;
           const Mk ok = counts & (Pn >= S(T_MIN)) & in_tile;
@@ -1132,7 +1155,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
           n += any_lane(ok);
           T = ok ? Pn : T;
           last = ok ? Mk{} + (k + 1) : last;
-          P = Pn > S(P_FLOOR) ? Pn : S(P_FLOOR);
+          P = vmax(Pn, S(P_FLOOR));
         }
         blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
         const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
@@ -1309,9 +1332,9 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     const S dy = S(ts.y0 + r) + S(0.5) - my;
     const S dy2 = dy * dy;
     const V t = quad.eval(dx, quad.row_b(dy), quad.row_c(dy));
-    const V e = vexp2(t > S(EXP2_FLOOR) ? t : S(EXP2_FLOOR));
+    const V e = vexp2(vmax(t, S(EXP2_FLOOR)));
     const V ae = op * e;
-    const V a = ae < S(ALPHA_MAX) ? ae : S(ALPHA_MAX);
+    const V a = vmin(ae, S(ALPHA_MAX));
     const Mk ok = (t <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < ts.last[r]);
     if (!any_lane(ok)) continue;
     const V inv_om = vrecip(S(1) - a);
