@@ -1131,34 +1131,37 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
       grow(wbuf, count);
       grow(wid, count);
       for (int r = 0; r < th; ++r) {
-        V T = V{} + S(1);
-        Mk last = Mk{} + 0;
+        V T_loop = V{} + S(1);
+        Mk last_loop = Mk{} + 0;
         int n = 0;
         const int32_t* list = rows.row(r);
         const int m = rows.size(r);
         // P is the product of (1 - alpha) over the Gaussians so far, T the transmittance: a pixel composites
         // Gaussian j iff P after it is still >= T_MIN. P never grows (each factor is <= 1), so a pixel that stops
         // stays stopped, and the only chain from one Gaussian to the next is one multiply. Below T_MIN its value
-        // no longer matters; the floor keeps it out of the denormals.
-        V P = V{} + S(1);
+        // no longer matters; the floor keeps it out of the denormals. Lanes right of the image start stopped.
+        V P = in_tile ? S(1) : S(0);
         for (int j = 0; j < m; ++j) {
-          if ((j & 7) == 0 && !any_lane(in_tile & (P >= S(T_MIN)))) break;  // every pixel of the row is done
+          if ((j & 7) == 0 && !any_lane(P >= S(T_MIN))) break;  // every pixel of the row is done
           const int k = list[j];
           const TileGaussian<S>& e = rows.gaussian(k);
           const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
           const V a = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
           const Mk counts = (t <= S(0)) & (a >= S(ALPHA_MIN));
           V Pn = counts ? P * (S(1) - a) : P;
-          const Mk ok = counts & (Pn >= S(T_MIN)) & in_tile;
+          const Mk ok = counts & (Pn >= S(T_MIN));
           wbuf[n] = ok ? a * P : S(0);
           wid[n] = e.id;
           n += any_lane(ok);
-          T = ok ? Pn : T;
-          last = ok ? Mk{} + (k + 1) : last;
+          T_loop = ok ? Pn : T_loop;
+          last_loop = ok ? Mk{} + (k + 1) : last_loop;
           P = vmax(Pn, S(P_FLOOR));
         }
         blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
         const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
+        // Copies, so that the loop's T and last stay in registers (their lanes are read one by one here).
+        const V T = T_loop;
+        const Mk last = last_loop;
         for (int l = 0; l < tw; ++l) lastp[o + l] = static_cast<int32_t>(last[l]);
         store_row(tfinal + o, T, tw);
         store_row(alpha + o, S(1) - T, tw);
