@@ -1323,7 +1323,7 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   const V zero = V{} + S(0);
   V sum_x = zero, sum_y = zero, sum_xx = zero, sum_xy = zero, sum_yy = zero, sum_op = zero;
   // The rows it contributes to and its blending weight on each: the feature gradients are summed from them
-  // after the rows, one channel at a time (F accumulators live through the rows would not fit in registers).
+  // after the rows (F accumulators live through the rows would not fit in registers).
   int used_rows[TILE];
   V row_weight[TILE];
   int nused = 0;
@@ -1373,12 +1373,18 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   acc[3] = -sum_xy;
   acc[4] = S(-0.5) * sum_yy;
   acc[5] = sum_op;
-  for (int ch = 0; ch < F; ++ch) {  // d/d(feature) = sum over its pixels of weight x upstream gradient
-    const V* gpc = ts.gpix + ch * TILE;
-    V s = V{} + S(0);
-    for (int i = 0; i < nused; ++i) s += row_weight[i] * gpc[used_rows[i]];
-    acc[GRAD_GEOM + ch] = s;
+  // d/d(feature) = sum over its pixels of weight x upstream gradient; with F fixed, the F sums stay in registers.
+  V dfeat_reg[NF > 0 ? NF : 1];
+  V* dfeat = NF > 0 ? dfeat_reg : acc + GRAD_GEOM;
+  for (int ch = 0; ch < F; ++ch) dfeat[ch] = zero;
+  for (int i = 0; i < nused; ++i) {
+    const V w = row_weight[i];
+    const V* gpr = ts.gpix + used_rows[i];
+#pragma GCC unroll 32
+    for (int ch = 0; ch < F; ++ch) dfeat[ch] += w * gpr[ch * TILE];
   }
+  if constexpr (NF > 0)
+    for (int ch = 0; ch < NF; ++ch) acc[GRAD_GEOM + ch] = dfeat_reg[ch];
   return true;
 }
 
