@@ -278,6 +278,11 @@ def test_bad_camera_and_options_raise() -> None:
     bad_focal.K[0, 0] = 0.0
     with pytest.raises(LangsurfError, match="focal lengths must be positive"):
         rasterize(**_valid(), camera=bad_focal, backend="torch")
+    for bad in ("viewmat", "K"):
+        cam = camera()
+        getattr(cam, bad)[0, 2] = float("nan")
+        with pytest.raises(LangsurfError, match="viewmat or camera.K contains NaN"):
+            rasterize(**_valid(), camera=cam, backend="torch")
     with pytest.raises(LangsurfError, match="image size must be positive"):
         rasterize(**_valid(), camera=RenderCamera(torch.eye(4).double(), camera().K, 0, 10), backend="torch")
     with pytest.raises(LangsurfError, match="unknown rasterizer backend"):

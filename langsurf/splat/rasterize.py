@@ -172,10 +172,11 @@ def _validate(
     viewmat, K = camera.viewmat, camera.K
     if tuple(viewmat.shape) != (4, 4) or tuple(K.shape) != (3, 3):
         raise LangsurfError(f"camera.viewmat must be [4, 4] and camera.K [3, 3], got {list(viewmat.shape)}, {list(K.shape)}")
-    if not (bool(torch.isfinite(viewmat).all()) and bool(torch.isfinite(K).all())):
+    k = K.tolist()  # 25 numbers: checked in Python, cheaper than a torch op each
+    if not all(math.isfinite(v) for row in viewmat.tolist() + k for v in row):
         raise LangsurfError("camera.viewmat or camera.K contains NaN or infinite values")
-    if not (float(K[0, 0]) > 0 and float(K[1, 1]) > 0):
-        raise LangsurfError(f"camera focal lengths must be positive, got fx={float(K[0, 0])}, fy={float(K[1, 1])}")
+    if not (k[0][0] > 0 and k[1][1] > 0):
+        raise LangsurfError(f"camera focal lengths must be positive, got fx={k[0][0]}, fy={k[1][1]}")
     if int(camera.width) <= 0 or int(camera.height) <= 0:
         raise LangsurfError(f"camera image size must be positive, got {camera.width}x{camera.height}")
     if not (0 < camera.near < camera.far) or math.isnan(camera.far):
