@@ -190,14 +190,13 @@ inline uint32_t lane_bits(M m) {
   return bits;
 }
 
-// Does the row segment [first, last] of pixel centres meet the ellipse's chord on this row, which has this centre
-// and squared half-width? Conservative (a small margin), so only rows without any alpha >= 1/255 are skipped.
-// T is S (one row) or VF<S> (one row per lane); the result is a bool or a mask.
-template <typename S, typename T>
-inline auto row_hits_ellipse(T centre, T half2, S first, S last) {
-  const T left = first - centre - S(1e-2), right = centre - last - S(1e-2);
-  const T h2 = half2 * S(1.0002) + S(1e-4);
-  // Bitwise, not short-circuit: one branch for the caller instead of three hard-to-predict ones.
+// Per lane (one row each): does the row segment [first, last] of pixel centres meet the ellipse's chord on the
+// row, which has this centre and squared half-width? Conservative (a small margin), so only rows without any
+// alpha >= 1/255 are skipped.
+template <typename S>
+inline VM<S> row_hits_ellipse(VF<S> centre, VF<S> half2, S first, S last) {
+  const VF<S> left = first - centre - S(1e-2), right = centre - last - S(1e-2);
+  const VF<S> h2 = half2 * S(1.0002) + S(1e-4);
   return !(((left > S(0)) & (left * left > h2)) | ((right > S(0)) & (right * right > h2)) | (half2 < S(-1e-4)));
 }
 
@@ -1148,7 +1147,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
           const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
           const V a = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
           const Mk counts = (t <= S(0)) & (a >= S(ALPHA_MIN));
-          V Pn = counts ? P * (S(1) - a) : P;
+          const V Pn = counts ? P * (S(1) - a) : P;
           const Mk ok = counts & (Pn >= S(T_MIN));
           wbuf[n] = ok ? a * P : S(0);
           wid[n] = e.id;
@@ -1348,7 +1347,7 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     row_weight[nused++] = wgt;
     // g . f for this Gaussian, in four partial sums: one chain of F dependent FMAs would take F x 4 cycles.
     const V* gpr = ts.gpix + r;
-    V gf4[4] = {V{} + S(0), V{} + S(0), V{} + S(0), V{} + S(0)};
+    V gf4[4] = {zero, zero, zero, zero};
 #pragma GCC unroll 32
     for (int ch = 0; ch < F; ++ch) gf4[ch & 3] += gpr[ch * TILE] * f[ch];
     const V gf = (gf4[0] + gf4[1]) + (gf4[2] + gf4[3]);
