@@ -24,7 +24,7 @@
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
-#if defined(__AVX512F__)
+#if defined(__AVX__)
 #include <immintrin.h>
 #endif
 #include <pthread.h>
@@ -68,46 +68,188 @@ constexpr double SH_C2[5] = {1.0925484305920792, -1.0925484305920792, 0.31539156
 constexpr double SH_C3[7] = {-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
                              -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
 
-// One tile row (16 pixels) as a GCC vector: g++ lowers it to whatever SIMD the target has (AVX-512, AVX2,
-// SSE2, NEON) or to scalar code, so no intrinsics are needed. Masks are 0 / -1 per lane.
-template <typename S>
-struct Lanes;
-template <>
-struct Lanes<float> {
-  typedef float V __attribute__((vector_size(TILE * sizeof(float))));
-  typedef int32_t M __attribute__((vector_size(TILE * sizeof(float))));
+// A tile row (16 pixels), or 16 Gaussians in the projection, is one VF<S> of 16 lanes. Where one vector register
+// holds 16 lanes (float on AVX-512) VF is a GCC vector. Elsewhere (AVX2: 8 floats, SSE2 and NEON: 4) it is a Split,
+// an array of register-wide GCC vectors with the same arithmetic: g++ (12) keeps a GCC vector wider than the
+// registers in memory and lowers its comparisons and selects lane by lane, with a branch per lane, which made the
+// kernel 12x slower on AVX2. Comparisons and selects of vectors go through lt, le, gt, ge and sel (a class cannot
+// overload ?:), on scalars they are the plain operators. Masks (VM) are 0 / -1 per lane. No intrinsics are needed;
+// those below are shortcuts guarded by the target's macros.
+#if defined(__AVX512F__)
+constexpr int REG_BYTES = 64;
+#elif defined(__AVX__)
+constexpr int REG_BYTES = 32;
+#else
+constexpr int REG_BYTES = 16;  // SSE2, NEON
+#endif
+template <typename E>
+struct Reg {
+  typedef E V __attribute__((vector_size(REG_BYTES)));
 };
-template <>
-struct Lanes<double> {
-  typedef double V __attribute__((vector_size(TILE * sizeof(double))));
-  typedef int64_t M __attribute__((vector_size(TILE * sizeof(double))));
+template <typename X>
+using Elem = std::remove_cv_t<std::remove_reference_t<decltype(std::declval<X>()[0])>>;
+
+template <typename R, int K>  // R: a register-wide GCC vector
+struct Split {
+  R p[K];
+  using E = Elem<R>;
+  // GCC vector types alias their element type, so the lanes can be addressed as an array.
+  E& operator[](int l) { return reinterpret_cast<E*>(p)[l]; }
+  E operator[](int l) const { return reinterpret_cast<const E*>(p)[l]; }
+};
+template <typename X>
+struct SplitInfo {
+  static constexpr bool split = false;
+  static constexpr int K = 1;
+};
+template <typename R, int K_>
+struct SplitInfo<Split<R, K_>> {
+  static constexpr bool split = true;
+  static constexpr int K = K_;
+};
+template <typename X>
+constexpr bool is_split = SplitInfo<X>::split;
+
+// Register k of x (x itself if it is one register).
+template <typename X>
+inline auto reg(const X& x, int k) {
+  if constexpr (is_split<X>)
+    return x.p[k];
+  else
+    return x;
+}
+// op(x...) register by register; the x and the result R are vectors of one shape (a register or a Split).
+template <typename R, typename Op, typename... X>
+inline R by_register(Op op, const X&... x) {
+  if constexpr (is_split<R>) {
+    R r;
+#pragma GCC unroll 8
+    for (int k = 0; k < SplitInfo<R>::K; ++k) r.p[k] = op(reg(x, k)...);
+    return r;
+  } else {
+    return op(x...);
+  }
+}
+
+#define LANGSURF_SPLIT_OPERATOR(op)                                                                    \
+  template <typename R, int K>                                                                        \
+  inline Split<R, K> operator op(const Split<R, K>& a, const Split<R, K>& b) {                        \
+    return by_register<Split<R, K>>([](R x, R y) { return x op y; }, a, b);                           \
+  }                                                                                                   \
+  template <typename R, int K>                                                                        \
+  inline Split<R, K> operator op(const Split<R, K>& a, Elem<R> b) {                                   \
+    return by_register<Split<R, K>>([b](R x) { return x op b; }, a);                                  \
+  }                                                                                                   \
+  template <typename R, int K>                                                                        \
+  inline Split<R, K> operator op(Elem<R> a, const Split<R, K>& b) {                                   \
+    return by_register<Split<R, K>>([a](R y) { return a op y; }, b);                                  \
+  }                                                                                                   \
+  template <typename R, int K, typename B>                                                            \
+  inline Split<R, K>& operator op##=(Split<R, K>& a, const B& b) {                                    \
+    return a = a op b;                                                                                \
+  }
+LANGSURF_SPLIT_OPERATOR(+)
+LANGSURF_SPLIT_OPERATOR(-)
+LANGSURF_SPLIT_OPERATOR(*)
+LANGSURF_SPLIT_OPERATOR(/)
+LANGSURF_SPLIT_OPERATOR(&)
+LANGSURF_SPLIT_OPERATOR(|)
+LANGSURF_SPLIT_OPERATOR(<<)
+#undef LANGSURF_SPLIT_OPERATOR
+template <typename R, int K>
+inline Split<R, K> operator-(const Split<R, K>& a) {
+  return by_register<Split<R, K>>([](R x) { return -x; }, a);
+}
+template <typename R, int K>
+inline Split<R, K> operator~(const Split<R, K>& a) {
+  return by_register<Split<R, K>>([](R x) { return ~x; }, a);
+}
+
+template <typename V>
+struct MaskOfT {
+  using type = decltype(std::declval<V>() < std::declval<V>());
+};
+template <typename R, int K>
+struct MaskOfT<Split<R, K>> {
+  using type = Split<decltype(std::declval<R>() < std::declval<R>()), K>;
+};
+
+template <typename S>
+struct Lanes {
+  static constexpr int K = TILE * static_cast<int>(sizeof(S)) / REG_BYTES;
+  using V = std::conditional_t<K == 1, typename Reg<S>::V, Split<typename Reg<S>::V, K>>;
+  using M = typename MaskOfT<V>::type;
 };
 template <typename S>
 using VF = typename Lanes<S>::V;
 template <typename S>
 using VM = typename Lanes<S>::M;
 
+// A comparison of two vectors, a vector and a scalar (broadcast), or two scalars (bool).
+template <typename A, typename B, typename Op>
+inline auto compare(const A& a, const B& b, Op op) {
+  if constexpr (std::is_arithmetic_v<A> && std::is_arithmetic_v<B>)
+    return op(a, b);
+  else if constexpr (std::is_arithmetic_v<A>)
+    return compare(B{} + static_cast<Elem<B>>(a), b, op);
+  else if constexpr (std::is_arithmetic_v<B>)
+    return compare(a, A{} + static_cast<Elem<A>>(b), op);
+  else
+    return by_register<typename MaskOfT<A>::type>(op, a, b);
+}
+template <typename A, typename B>
+inline auto lt(const A& a, const B& b) {
+  return compare(a, b, std::less<>());
+}
+template <typename A, typename B>
+inline auto le(const A& a, const B& b) {
+  return compare(a, b, std::less_equal<>());
+}
+template <typename A, typename B>
+inline auto gt(const A& a, const B& b) {
+  return compare(a, b, std::greater<>());
+}
+template <typename A, typename B>
+inline auto ge(const A& a, const B& b) {
+  return compare(a, b, std::greater_equal<>());
+}
+
+// m ? a : b, lane by lane for a mask vector m, or for a bool.
+template <typename M, typename T>
+inline T sel(const M& m, const T& a, const T& b) {
+  if constexpr (std::is_same_v<M, bool>)
+    return m ? a : b;
+  else
+    return by_register<T>([](auto mm, auto x, auto y) { return mm ? x : y; }, m, a, b);
+}
+
 // 2^t for t in [EXP2_FLOOR, 0]: 2^n * p(f), p a degree-5 fit of 2^f on [-0.5, 0.5] (relative error < 3e-7 in
-// float). The scaling by 2^n is one vscalefps where AVX-512 has it, else built from the exponent bits.
-inline VF<float> vexp2(VF<float> t) {
+// float). The scaling by 2^n is one vscalefps where AVX-512 has it, else built from the exponent bits. One
+// register at a time.
+template <typename R>
+inline R vexp2_register(R t) {
 #if defined(__AVX512F__)
-  const VF<float> n = reinterpret_cast<VF<float>>(
+  const R n = reinterpret_cast<R>(
       _mm512_roundscale_ps(reinterpret_cast<__m512>(t), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
 #else
-  const VF<float> n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (no -ffast-math, so not folded)
+  const R n = (t + 12582912.0f) - 12582912.0f;  // round to nearest (no -ffast-math, so not folded)
 #endif
-  const VF<float> f = t - n;
-  VF<float> p = f * 1.3276431e-3f + 9.6755410e-3f;
+  const R f = t - n;
+  R p = f * 1.3276431e-3f + 9.6755410e-3f;
   p = p * f + 5.5507135e-2f;
   p = p * f + 2.4022120e-1f;
   p = p * f + 6.9314694e-1f;
   p = p * f + 1.0000001f;
 #if defined(__AVX512F__)
-  return reinterpret_cast<VF<float>>(_mm512_scalef_ps(reinterpret_cast<__m512>(p), reinterpret_cast<__m512>(n)));
+  return reinterpret_cast<R>(_mm512_scalef_ps(reinterpret_cast<__m512>(p), reinterpret_cast<__m512>(n)));
 #else
-  const VM<float> bits = (__builtin_convertvector(n, VM<float>) + 127) << 23;
-  return p * (VF<float>)bits;
+  using I = decltype(t < t);
+  const I bits = (__builtin_convertvector(n, I) + 127) << 23;
+  return p * reinterpret_cast<R>(bits);
 #endif
+}
+inline VF<float> vexp2(VF<float> t) {
+  return by_register<VF<float>>([](auto x) { return vexp2_register(x); }, t);
 }
 inline VF<double> vexp2(VF<double> t) {
   VF<double> r;
@@ -133,23 +275,30 @@ struct Quadratic {
   VF<S> eval(const VF<S>& dx, S b, S c) const { return (qa * dx + b) * dx + c; }
 };
 
-// Lane-wise max and min of finite values (and a scalar): one instruction where AVX-512 has it; the portable
-// select is two (compare, blend), since without -ffast-math it must also order NaNs.
+// Lane-wise max and min of finite values (and a scalar): one instruction where AVX has it (vmaxps returns its
+// first operand iff it is the greater); the portable select is two (compare, blend), since without -ffast-math it
+// must also order NaNs.
 template <typename S>
 inline VF<S> vmax(VF<S> a, S b) {
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<S, float>)
     return reinterpret_cast<VF<float>>(_mm512_max_ps(reinterpret_cast<__m512>(a), _mm512_set1_ps(b)));
+#elif defined(__AVX__)
+  if constexpr (std::is_same_v<S, float>)
+    return by_register<VF<float>>([b](auto x) { return decltype(x)(_mm256_max_ps(__m256(x), _mm256_set1_ps(b))); }, a);
 #endif
-  return a > b ? a : VF<S>{} + b;
+  return sel(gt(a, b), a, VF<S>{} + b);
 }
 template <typename S>
 inline VF<S> vmin(VF<S> a, S b) {
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<S, float>)
     return reinterpret_cast<VF<float>>(_mm512_min_ps(reinterpret_cast<__m512>(a), _mm512_set1_ps(b)));
+#elif defined(__AVX__)
+  if constexpr (std::is_same_v<S, float>)
+    return by_register<VF<float>>([b](auto x) { return decltype(x)(_mm256_min_ps(__m256(x), _mm256_set1_ps(b))); }, a);
 #endif
-  return a < b ? a : VF<S>{} + b;
+  return sel(lt(a, b), a, VF<S>{} + b);
 }
 
 // 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), where the target has
@@ -171,6 +320,13 @@ inline bool any_lane(V m) {
     const __m512i v = reinterpret_cast<__m512i>(m);
     return _mm512_test_epi32_mask(v, v) != 0;
   }
+#elif defined(__AVX__)
+  if constexpr (is_split<V> && sizeof(reg(m, 0)) == 32) {
+    auto any = reg(m, 0);
+    for (int k = 1; k < SplitInfo<V>::K; ++k) any |= reg(m, k);
+    const __m256i v = reinterpret_cast<__m256i>(any);
+    return !_mm256_testz_si256(v, v);
+  }
 #endif
   uint64_t words[sizeof(V) / 8];
   std::memcpy(words, &m, sizeof(V));
@@ -184,6 +340,10 @@ template <typename M>
 inline uint32_t lane_bits(M m) {
 #if defined(__AVX512F__)
   if constexpr (sizeof(M) == 64 && sizeof(m[0]) == 4) return _mm512_movepi32_mask(reinterpret_cast<__m512i>(m));
+#elif defined(__AVX__)
+  if constexpr (is_split<M> && sizeof(m[0]) == 4 && SplitInfo<M>::K == 2)
+    return static_cast<uint32_t>(_mm256_movemask_ps(reinterpret_cast<__m256>(reg(m, 0)))) |
+           static_cast<uint32_t>(_mm256_movemask_ps(reinterpret_cast<__m256>(reg(m, 1)))) << 8;
 #endif
   uint32_t bits = 0;
   for (int l = 0; l < TILE; ++l) bits |= static_cast<uint32_t>(m[l] != 0) << l;
@@ -197,7 +357,7 @@ template <typename S>
 inline VM<S> row_hits_ellipse(VF<S> centre, VF<S> half2, S first, S last) {
   const VF<S> left = first - centre - S(1e-2), right = centre - last - S(1e-2);
   const VF<S> h2 = half2 * S(1.0002) + S(1e-4);
-  return !(((left > S(0)) & (left * left > h2)) | ((right > S(0)) & (right * right > h2)) | (half2 < S(-1e-4)));
+  return ~((gt(left, S(0)) & gt(left * left, h2)) | (gt(right, S(0)) & gt(right * right, h2)) | lt(half2, S(-1e-4)));
 }
 
 // Which of a tile's 16 rows (one per lane: row index rowv, pixel centre y centre_y) lie within ey of the centre of
@@ -207,7 +367,7 @@ inline VM<S> rows_hit(const S* g, const VF<S>& rowv, const VF<S>& centre_y, int 
   const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey = g[6], ey2 = g[7];
   const S cy = my - S(y0);
   const VF<S> dy = centre_y - my;
-  return (rowv >= cy - ey - S(0.5)) & (rowv <= cy + ey - S(0.5)) &
+  return ge(rowv, cy - ey - S(0.5)) & le(rowv, cy + ey - S(0.5)) &
          row_hits_ellipse(mx - (B / A) * dy, (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A)), first, last);
 }
 
@@ -216,26 +376,60 @@ inline VM<S> rows_hit(const S* g, const VF<S>& rowv, const VF<S>& centre_y, int 
 template <typename S>
 inline VF<S> transpose_sum(const VF<S>* v) {
   using V = VF<S>;
-  using Mk = VM<S>;
-  static_assert(TILE == 16, "the shuffle masks assume 16 lanes");
-  const Mk lo1 = {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23};
-  const Mk hi1 = lo1 + 8;
-  const Mk lo2 = {0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27};
-  const Mk hi2 = lo2 + 4;
-  const Mk lo3 = {0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25, 28, 29};
-  const Mk hi3 = lo3 + 2;
-  const Mk lo4 = {0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30};
-  const Mk hi4 = lo4 + 1;
-  V a[8], b[4], c[2];
-  for (int i = 0; i < 8; ++i) a[i] = __builtin_shuffle(v[2 * i], v[2 * i + 1], lo1) + __builtin_shuffle(v[2 * i], v[2 * i + 1], hi1);
-  for (int i = 0; i < 4; ++i) b[i] = __builtin_shuffle(a[2 * i], a[2 * i + 1], lo2) + __builtin_shuffle(a[2 * i], a[2 * i + 1], hi2);
-  for (int i = 0; i < 2; ++i) c[i] = __builtin_shuffle(b[2 * i], b[2 * i + 1], lo3) + __builtin_shuffle(b[2 * i], b[2 * i + 1], hi3);
-  return __builtin_shuffle(c[0], c[1], lo4) + __builtin_shuffle(c[0], c[1], hi4);
+  if constexpr (is_split<V>) {
+    V out;
+#if defined(__AVX__)
+    if constexpr (std::is_same_v<S, float> && SplitInfo<V>::K == 2) {
+      // The two halves of each row added, then each group of 8 rows reduced by horizontal adds: hadd(hadd(q0, q1),
+      // hadd(q2, q3)) holds the sums of q0..q3 over their low 4 lanes in its low half, over the high 4 in its high.
+      __m256 q[TILE];
+      for (int i = 0; i < TILE; ++i) q[i] = reinterpret_cast<__m256>(v[i].p[0] + v[i].p[1]);
+      for (int h = 0; h < 2; ++h) {
+        const __m256* g = q + 8 * h;
+        const __m256 b0 = _mm256_hadd_ps(_mm256_hadd_ps(g[0], g[1]), _mm256_hadd_ps(g[2], g[3]));
+        const __m256 b1 = _mm256_hadd_ps(_mm256_hadd_ps(g[4], g[5]), _mm256_hadd_ps(g[6], g[7]));
+        out.p[h] = reinterpret_cast<decltype(out.p[h] + 0)>(
+            _mm256_add_ps(_mm256_permute2f128_ps(b0, b1, 0x20), _mm256_permute2f128_ps(b0, b1, 0x31)));
+      }
+      return out;
+    }
+#endif
+    for (int i = 0; i < TILE; ++i) {
+      auto part = reg(v[i], 0);
+      for (int k = 1; k < SplitInfo<V>::K; ++k) part += reg(v[i], k);
+      S sum = 0;
+      for (size_t l = 0; l < sizeof(part) / sizeof(S); ++l) sum += part[l];
+      out[i] = sum;
+    }
+    return out;
+  } else {
+    using Mk = VM<S>;
+    static_assert(TILE == 16, "the shuffle masks assume 16 lanes");
+    const Mk lo1 = {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23};
+    const Mk hi1 = lo1 + 8;
+    const Mk lo2 = {0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25, 26, 27};
+    const Mk hi2 = lo2 + 4;
+    const Mk lo3 = {0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25, 28, 29};
+    const Mk hi3 = lo3 + 2;
+    const Mk lo4 = {0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30};
+    const Mk hi4 = lo4 + 1;
+    V a[8], b[4], c[2];
+    for (int i = 0; i < 8; ++i) a[i] = __builtin_shuffle(v[2 * i], v[2 * i + 1], lo1) + __builtin_shuffle(v[2 * i], v[2 * i + 1], hi1);
+    for (int i = 0; i < 4; ++i) b[i] = __builtin_shuffle(a[2 * i], a[2 * i + 1], lo2) + __builtin_shuffle(a[2 * i], a[2 * i + 1], hi2);
+    for (int i = 0; i < 2; ++i) c[i] = __builtin_shuffle(b[2 * i], b[2 * i + 1], lo3) + __builtin_shuffle(b[2 * i], b[2 * i + 1], hi3);
+    return __builtin_shuffle(c[0], c[1], lo4) + __builtin_shuffle(c[0], c[1], hi4);
+  }
 }
 
 // In place, v[c][l] <- v[l][c] for 16 vectors of 16 floats: four rounds, round k swapping bit k of the vector
 // index with bit k of the lane index (two-source shuffles, one instruction each on AVX-512).
 inline void transpose16(VF<float>* v) {
+#if !defined(__AVX512F__)  // VF is a Split: through memory
+  float t[TILE][TILE];
+  std::memcpy(t, v, sizeof(t));
+  for (int r = 0; r < TILE; ++r)
+    for (int c = 0; c < TILE; ++c) v[c][r] = t[r][c];
+#else
   using Mk = VM<float>;
   static_assert(TILE == 16, "the shuffle masks assume 16 lanes");
   const Mk lo[4] = {{0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30},
@@ -255,6 +449,7 @@ inline void transpose16(VF<float>* v) {
       v[r] = __builtin_shuffle(a, b, lo[k]);
       v[r | (1 << k)] = __builtin_shuffle(a, b, hi[k]);
     }
+#endif
 }
 
 bool profiling() {
@@ -436,19 +631,15 @@ inline T splat(typename Num<T>::S s) {
   else
     return T{} + s;
 }
-template <typename T, typename M>
-inline T sel(M m, T a, T b) {
-  return m ? a : b;
-}
 inline bool not_(bool m) { return !m; }
 inline VM<float> not_(VM<float> m) { return ~m; }
 template <typename T>
 inline T min_(T a, T b) {  // std::min's semantics: b if b < a, else a
-  return sel(b < a, b, a);
+  return sel(lt(b, a), b, a);
 }
 template <typename T>
 inline T max_(T a, T b) {  // std::max's semantics: b if a < b, else a
-  return sel(a < b, b, a);
+  return sel(lt(a, b), b, a);
 }
 template <typename T, typename Fn>
 inline T per_lane(T x, Fn fn) {
@@ -689,7 +880,7 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
   const T* m = in.m;
   for (int r = 0; r < 3; ++r) o.mc[r] = R[3 * r] * m[0] + R[3 * r + 1] * m[1] + R[3 * r + 2] * m[2] + cam.t[r];
   const T x = o.mc[0], y = o.mc[1], z = o.mc[2];
-  const M in_depth = (z > cam.near) & (z < cam.far);
+  const M in_depth = gt(z, cam.near) & lt(z, cam.far);
 
   quat_to_rot(in.q, o.Rq, o.inv_qnorm);
   const T* s = in.s;
@@ -705,8 +896,8 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
 
   const T rz = 1 / z;
   const T ux = x / z, uy = y / z;
-  o.clip_x = not_((ux >= -cam.lim_x_neg) & (ux <= cam.lim_x_pos));
-  o.clip_y = not_((uy >= -cam.lim_y_neg) & (uy <= cam.lim_y_pos));
+  o.clip_x = not_(ge(ux, -cam.lim_x_neg) & le(ux, cam.lim_x_pos));
+  o.clip_y = not_(ge(uy, -cam.lim_y_neg) & le(uy, cam.lim_y_pos));
   o.tx = z * min_(splat<T>(cam.lim_x_pos), max_(splat<T>(-cam.lim_x_neg), ux));
   o.ty = z * min_(splat<T>(cam.lim_y_pos), max_(splat<T>(-cam.lim_y_neg), uy));
   const T zero = splat<T>(S(0));
@@ -721,7 +912,7 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
   o.b = JC[0] * o.J[3] + JC[1] * o.J[4] + JC[2] * o.J[5];
   o.c = JC[3] * o.J[3] + JC[4] * o.J[4] + JC[5] * o.J[5] + S(DILATION);
   o.det = o.a * o.c - o.b * o.b;
-  const M positive = o.det > 0;
+  const M positive = gt(o.det, S(0));
   o.conic[0] = o.c / o.det, o.conic[1] = -o.b / o.det, o.conic[2] = o.a / o.det;
   o.mean2d[0] = cam.fx * x / z + cam.cx;
   o.mean2d[1] = cam.fy * y / z + cam.cy;
@@ -730,11 +921,11 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
   const T lam = mid + sqrt_(max_(mid * mid - o.det, splat<T>(S(0.1))));
   o.radius = ceil_(S(3) * sqrt_(lam));
   const T u = o.mean2d[0], v = o.mean2d[1];
-  const M on_screen = (u + o.radius > 0) & (u - o.radius < S(cam.W)) & (v + o.radius > 0) & (v - o.radius < S(cam.H));
+  const M on_screen = gt(u + o.radius, S(0)) & lt(u - o.radius, S(cam.W)) & gt(v + o.radius, S(0)) & lt(v - o.radius, S(cam.H));
   o.live = in_depth & positive & on_screen;
 
-  const M first_shorter = s[1] < s[0];
-  const M third = s[2] < sel(first_shorter, s[1], s[0]);
+  const M first_shorter = lt(s[1], s[0]);
+  const M third = lt(s[2], sel(first_shorter, s[1], s[0]));
   o.axis[2] = third;
   o.axis[1] = first_shorter & not_(third);
   o.axis[0] = not_(first_shorter) & not_(third);
@@ -744,7 +935,7 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
     for (int k = 0; k < 3; ++k) col[k] = sel(o.axis[1], o.Rq[3 * k + 1], sel(o.axis[2], o.Rq[3 * k + 2], o.Rq[3 * k]));
     n[r] = R[3 * r] * col[0] + R[3 * r + 1] * col[1] + R[3 * r + 2] * col[2];
   }
-  o.flip = sel((n[0] * o.mc[0] + n[1] * o.mc[1] + n[2] * o.mc[2]) > 0, splat<T>(S(-1)), splat<T>(S(1)));
+  o.flip = sel(gt(n[0] * o.mc[0] + n[1] * o.mc[1] + n[2] * o.mc[2], S(0)), splat<T>(S(-1)), splat<T>(S(1)));
   for (int r = 0; r < 3; ++r) o.normal[r] = n[r] * o.flip;
   o.nm = o.normal[0] * o.mc[0] + o.normal[1] * o.mc[1] + o.normal[2] * o.mc[2];
 
@@ -896,7 +1087,7 @@ class RowLists {
       const V b = quad.row_b(dy), c = quad.row_c(dy);
       std::memcpy(row_bc_.data() + static_cast<size_t>(k) * 2 * TILE, &b, sizeof(V));
       std::memcpy(row_bc_.data() + (static_cast<size_t>(k) * 2 + 1) * TILE, &c, sizeof(V));
-      const Mk hit = rows_hit(g, rowv, centre_y, y0, first, lastx) & (rowv < S(th));
+      const Mk hit = rows_hit(g, rowv, centre_y, y0, first, lastx) & lt(rowv, S(th));
       // Written to every row, kept only where it hits: no branch to mispredict.
       for (int r = 0; r < TILE; ++r) pos_[static_cast<size_t>(r) * cap_ + size[r]] = k;
       size -= hit;  // a hit is -1
@@ -1139,21 +1330,21 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
         // Gaussian j iff P after it is still >= T_MIN. P never grows (each factor is <= 1), so a pixel that stops
         // stays stopped, and the only chain from one Gaussian to the next is one multiply. Below T_MIN its value
         // no longer matters; the floor keeps it out of the denormals. Lanes right of the image start stopped.
-        V P = in_tile ? S(1) : S(0);
+        V P = sel(in_tile, V{} + S(1), V{});
         for (int j = 0; j < m; ++j) {
-          if ((j & 7) == 0 && !any_lane(P >= S(T_MIN))) break;  // every pixel of the row is done
+          if ((j & 7) == 0 && !any_lane(ge(P, S(T_MIN)))) break;  // every pixel of the row is done
           const int k = list[j];
           const TileGaussian<S>& e = rows.gaussian(k);
           const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
           const V a = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
-          const Mk counts = (t <= S(0)) & (a >= S(ALPHA_MIN));
-          const V Pn = counts ? P * (S(1) - a) : P;
-          const Mk ok = counts & (Pn >= S(T_MIN));
-          wbuf[n] = ok ? a * P : S(0);
+          const Mk counts = le(t, S(0)) & ge(a, S(ALPHA_MIN));
+          const V Pn = sel(counts, P * (S(1) - a), P);
+          const Mk ok = counts & ge(Pn, S(T_MIN));
+          wbuf[n] = sel(ok, a * P, V{});
           wid[n] = e.id;
           n += any_lane(ok);
-          T_loop = ok ? Pn : T_loop;
-          last_loop = ok ? Mk{} + (k + 1) : last_loop;
+          T_loop = sel(ok, Pn, T_loop);
+          last_loop = sel(ok, Mk{} + (k + 1), last_loop);
           P = vmax(Pn, S(P_FLOOR));
         }
         blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
@@ -1199,7 +1390,7 @@ inline void project_one_backward(const Params<typename Num<T>::S>& P, const Came
   if (P.sh_degree >= 0) {
     const int nb = (P.sh_degree + 1) * (P.sh_degree + 1);
     T drgb[3];
-    for (int ch = 0; ch < 3; ++ch) drgb[ch] = sel(o.raw[ch] >= 0, grgb[ch], zero);
+    for (int ch = 0; ch < 3; ++ch) drgb[ch] = sel(ge(o.raw[ch], S(0)), grgb[ch], zero);
     for (int k = 0; k < nb; ++k)
       for (int ch = 0; ch < 3; ++ch) out.dco[3 * k + ch] = o.basis[k] * drgb[ch];
     if (P.sh_degree > 0) {
@@ -1218,7 +1409,7 @@ inline void project_one_backward(const Params<typename Num<T>::S>& P, const Came
   }
   dmc[2] += gdepth;
   // plane = |n . mc| (torch's abs: gradient sign(n . mc))
-  const T sgn = sel(o.nm > 0, splat<T>(S(1)), sel(o.nm < 0, splat<T>(S(-1)), zero));
+  const T sgn = sel(gt(o.nm, S(0)), splat<T>(S(1)), sel(lt(o.nm, S(0)), splat<T>(S(-1)), zero));
   T dn[3];
   for (int r = 0; r < 3; ++r) {
     dn[r] = gnormal[r] + gplane * sgn * o.mc[r];
@@ -1328,7 +1519,7 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   int nused = 0;
   // The rows it meets that have a pixel it may have contributed to, found for all 16 rows at once.
   for (uint32_t rows = lane_bits(rows_hit(g, ts.rowv, ts.centre_y, ts.y0, ts.px[0], ts.px[ts.tw - 1]) &
-                                 (Mk{} + kk < ts.row_last));
+                                 lt(Mk{} + kk, ts.row_last));
        rows != 0; rows &= rows - 1) {
     const int r = __builtin_ctz(rows);
     const S dy = S(ts.y0 + r) + S(0.5) - my;
@@ -1337,11 +1528,11 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     const V e = vexp2(vmax(t, S(EXP2_FLOOR)));
     const V ae = op * e;
     const V a = vmin(ae, S(ALPHA_MAX));
-    const Mk ok = (t <= S(0)) & (a >= S(ALPHA_MIN)) & (kv < ts.last[r]);
+    const Mk ok = le(t, S(0)) & ge(a, S(ALPHA_MIN)) & lt(kv, ts.last[r]);
     if (!any_lane(ok)) continue;
     const V inv_om = vrecip(S(1) - a);
-    const V Tb = ok ? ts.T[r] * inv_om : ts.T[r];  // transmittance in front of this Gaussian
-    const V aa = ok ? a : S(0);
+    const V Tb = sel(ok, ts.T[r] * inv_om, ts.T[r]);  // transmittance in front of this Gaussian
+    const V aa = sel(ok, a, zero);
     const V wgt = aa * Tb;
     used_rows[nused] = r;
     row_weight[nused++] = wgt;
@@ -1351,18 +1542,18 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
 #pragma GCC unroll 32
     for (int ch = 0; ch < F; ++ch) gf4[ch & 3] += gpr[ch * TILE] * f[ch];
     const V gf = (gf4[0] + gf4[1]) + (gf4[2] + gf4[3]);
-    const V dal = ok ? Tb * gf - ts.Racc[r] * inv_om : S(0);
+    const V dal = sel(ok, Tb * gf - ts.Racc[r] * inv_om, zero);
     ts.Racc[r] += wgt * gf;
     ts.T[r] = Tb;
-    const Mk unclamped = ae <= S(ALPHA_MAX);
-    const V dp = unclamped ? aa * dal : S(0);  // d/d(power)
+    const Mk unclamped = le(ae, S(ALPHA_MAX));
+    const V dp = sel(unclamped, aa * dal, zero);  // d/d(power)
     const V xdp = dx * dp;
     sum_x += xdp;
     sum_xx += dx * xdp;
     sum_xy += dy * xdp;
     sum_y += dy * dp;
     sum_yy += dy2 * dp;
-    sum_op += unclamped ? e * dal : S(0);
+    sum_op += sel(unclamped, e * dal, zero);
   }
   if (nused == 0) return false;
   // power = -(A dx^2 + C dy^2) / 2 - B dx dy, dx = px - mx, dy = py - my
