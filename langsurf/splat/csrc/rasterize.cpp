@@ -93,6 +93,15 @@ template <typename R, int K>  // R: a register-wide GCC vector
 struct Split {
   R p[K];
   using E = Elem<R>;
+  // Copies register by register: g++'s own copy of the array moves it through general registers 8 bytes at a time.
+  Split() = default;
+  Split(const Split& o) {
+    for (int k = 0; k < K; ++k) p[k] = o.p[k];
+  }
+  Split& operator=(const Split& o) {
+    for (int k = 0; k < K; ++k) p[k] = o.p[k];
+    return *this;
+  }
   // GCC vector types alias their element type, so the lanes can be addressed as an array.
   E& operator[](int l) { return reinterpret_cast<E*>(p)[l]; }
   E operator[](int l) const { return reinterpret_cast<const E*>(p)[l]; }
@@ -1121,7 +1130,17 @@ inline void blend_chunk(const VF<S>* w, const int32_t* ids, int n, const S* feat
   for (int c = 0; c < NC; ++c) out[c0 + c] = acc[c];
 }
 
-template <typename S, int NC = 16>
+// At most this many channels per chunk: their sums, the weight and one broadcast fit the vector registers (32 on
+// AVX-512 and NEON, 16 on AVX2 and SSE2; 16 channels measured best on AVX-512).
+#if defined(__AVX512F__)
+constexpr int BLEND_CHUNK = 16;
+#elif defined(__aarch64__)
+constexpr int BLEND_CHUNK = (32 - 3) / Lanes<float>::K;
+#else
+constexpr int BLEND_CHUNK = (16 - 3) / Lanes<float>::K;
+#endif
+
+template <typename S, int NC = BLEND_CHUNK>
 inline void blend_chunk_dispatch(int nc, const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, int c0,
                                  VF<S>* out) {
   if constexpr (NC > 0) {
@@ -1133,7 +1152,7 @@ inline void blend_chunk_dispatch(int nc, const VF<S>* w, const int32_t* ids, int
 // out[c] = sum_j w[j] * feats[ids[j]][c] for all F channels, in as few register-sized chunks as possible.
 template <typename S>
 inline void blend_features(const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, VF<S>* out) {
-  const int chunks = (F + 15) / 16;
+  const int chunks = (F + BLEND_CHUNK - 1) / BLEND_CHUNK;
   for (int k = 0, c0 = 0; k < chunks; ++k) {
     const int nc = (F - c0 + (chunks - k) - 1) / (chunks - k);  // chunks as even as possible
     blend_chunk_dispatch<S>(nc, w, ids, n, feats, F, c0, out);
