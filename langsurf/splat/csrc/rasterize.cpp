@@ -310,12 +310,18 @@ inline VF<S> vmin(VF<S> a, S b) {
   return sel(lt(a, b), a, VF<S>{} + b);
 }
 
-// 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), where the target has
-// it; a division takes the divider ~8 cycles per vector, and the backward does one per Gaussian per row.
+// 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), or AVX's 12-bit one
+// plus one step (relative error ~2e-7), where the target has them; a division takes the divider ~8 cycles per
+// vector, and the backward does one per Gaussian per row.
 inline VF<float> vrecip(VF<float> x) {
 #if defined(__AVX512F__)
   const VF<float> r = reinterpret_cast<VF<float>>(_mm512_rcp14_ps(reinterpret_cast<__m512>(x)));
   return r * (2.0f - x * r);
+#elif defined(__AVX__)
+  return by_register<VF<float>>([](auto y) {
+    const decltype(y) r = reinterpret_cast<decltype(y)>(_mm256_rcp_ps(reinterpret_cast<__m256>(y)));
+    return r * (2.0f - y * r);
+  }, x);
 #else
   return 1.0f / x;
 #endif
@@ -662,10 +668,18 @@ inline T per_lane(T x, Fn fn) {
 }
 template <typename T>
 inline T sqrt_(T x) {
+#if defined(__AVX__) && !defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, VF<float>>)
+    return by_register<T>([](auto y) { return decltype(y)(_mm256_sqrt_ps(__m256(y))); }, x);
+#endif
   return per_lane(x, [](auto v) { return std::sqrt(v); });
 }
 template <typename T>
 inline T ceil_(T x) {
+#if defined(__AVX__) && !defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, VF<float>>)
+    return by_register<T>([](auto y) { return decltype(y)(_mm256_ceil_ps(__m256(y))); }, x);
+#endif
   return per_lane(x, [](auto v) { return std::ceil(v); });
 }
 template <typename T>
