@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import platform
+
 import pytest
 import torch
 
@@ -200,3 +202,29 @@ def _fit(backend: str, steps: int = 25) -> list[float]:
         opt.step()
         losses.append(float(loss))
     return losses
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="builds for generic x86-64")
+def test_portable_build_matches_native() -> None:
+    """The kernel built for generic x86-64 (SSE2: 16 lanes as 4 registers) gives the native build's outputs and
+    gradients: the native build covers AVX-512 (one register per row) or AVX2 (two), this the narrowest path."""
+    portable = _cpu._build("rasterize.cpp", ["-march=x86-64"])
+    native = _cpu.extension()
+    p, cam = random_scene(300, 5, torch.float32, sh_degree=3, channels=6, width=70, height=50)
+    args = (p["means"], p["quats"], p["scales"], p["opacities"], p["colors"], p["channels"], torch.zeros(3),
+            cam.viewmat, cam.K, cam.width, cam.height, float(cam.near), float(cam.far), 3)  # fmt: skip
+    g = torch.Generator().manual_seed(3)
+    shapes = [(3, 50, 70), (6, 50, 70), (50, 70), (50, 70), (3, 50, 70), (50, 70)]
+    upstream = [torch.randn(s, generator=g) for s in shapes]
+    results = []
+    for ext in (native, portable):
+        problems, out = ext.forward(*args)
+        assert problems == 0
+        grads = ext.backward(*args, *out[8:], upstream)
+        results.append((out[:6], grads))
+    (out_n, grads_n), (out_p, grads_p) = results
+    assert float(out_n[0].abs().max()) > 0.1  # the scene is visible
+    for a, b in zip(out_n, out_p):
+        torch.testing.assert_close(b, a, atol=1e-4, rtol=0)
+    for a, b in zip(grads_n, grads_p):
+        torch.testing.assert_close(b, a, atol=1e-3 * float(a.abs().max()) + 1e-6, rtol=1e-3)

@@ -68,11 +68,15 @@ def _native_flags() -> list[str]:
     return ["-march=native"] if probe.returncode == 0 else []
 
 
-def _build(source: str) -> ModuleType:
+def _build(source: str, arch: list[str] | None = None) -> ModuleType:
+    """Builds csrc/<source> for this CPU, or with the given -march flags (tests build a portable one)."""
     from torch.utils import cpp_extension
 
-    arch = _native_flags()
-    name = f"{_KERNELS[source][0]}_{_machine_key()}"
+    if arch is None:
+        arch, key = _native_flags(), _machine_key()
+    else:
+        key = "arch_" + hashlib.sha1(" ".join(arch).encode()).hexdigest()[:10]
+    name = f"{_KERNELS[source][0]}_{key}"
     build_dir = _cache_dir() / name
     build_dir.mkdir(parents=True, exist_ok=True)
     return cpp_extension.load(
