@@ -36,6 +36,24 @@ from langsurf.splat.rasterize import RenderCamera, rasterize  # noqa: E402
 from langsurf.runtime import keep_freed_memory  # noqa: E402
 
 
+def cpu_description() -> str:
+    """The CPU model and the widest vector unit the kernel uses on it: timings differ ~2x between AVX-512 and AVX2."""
+    model, flags = "unknown cpu", set()
+    try:
+        for line in open("/proc/cpuinfo"):
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() in ("flags", "Features"):
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    simd = next((name for flag, name in [("avx512f", "AVX-512"), ("avx2", "AVX2"), ("asimd", "NEON")] if flag in flags),
+                "SSE2 or narrower")  # fmt: skip
+    return f"{model}, {simd}"
+
+
 def make_scene(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     z = 2.0 + 6.0 * torch.rand(n, generator=g)
@@ -122,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
 
     rows = []
-    print(f"threads={torch.get_num_threads()}  runs={args.runs} (median)  warmup={args.warmup}", file=sys.stderr)
+    print(f"{cpu_description()}  threads={torch.get_num_threads()}  runs={args.runs} (median)  warmup={args.warmup}",
+          file=sys.stderr)  # fmt: skip
     header = f"{'backend':8} {'N':>7} {'size':>8} {'C':>3} {'forward ms':>11} {'fwd+bwd ms':>11} {'fwd+bwd CPU ms':>15}"
     print(header)
     for n in args.n:

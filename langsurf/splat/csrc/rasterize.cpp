@@ -3,15 +3,15 @@
 // Mirrors langsurf/splat/_torch_impl.py (project, rasterize, _composite) and sh.py (eval_sh) step by step;
 // the semantics are documented in rasterize.py. Phases:
 //   1. project      per chunk of 1024 Gaussians, the input value checks (ValueProblem), then 16 Gaussians per
-//                   step (one per lane of a GCC vector; double: one at a time, same code): EWA projection,
+//                   step (one per lane of a VF; double: one at a time, same code): EWA projection,
 //                   SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
 //                   filled in depth order (parallel over runs of the sorted Gaussians, each with its cursors)
 //   3. rasterize    per 16x16 tile (parallel, dynamic): the tile's Gaussians copied into a contiguous array
 //                   with their exponent's per-row coefficients, and per-row lists of those whose alpha >= 1/255
 //                   ellipse meets the row (all 16 rows tested at once, rows_hit); a tile row (16 pixels) is one
-//                   GCC vector, composited branch-free, then its features blended in registers; images are
-//                   planar [channels, H, W]
+//                   VF (one AVX-512 register, two AVX2 ones, four SSE2 or NEON ones), composited branch-free,
+//                   then its features blended in registers; images are planar [channels, H, W]
 //   backward: the same tiles back to front (per Gaussian, the rows it meets found at once, its gradient sums in
 //   registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
 //   Gaussian (16 per step) the backward of the projection, SH and geometry down to means, quats, scales,
