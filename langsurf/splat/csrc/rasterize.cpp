@@ -71,10 +71,10 @@ constexpr double SH_C3[7] = {-0.5900435899266435, 2.890611442640554, -0.45704579
 // A tile row (16 pixels), or 16 Gaussians in the projection, is one VF<S> of 16 lanes. Where one vector register
 // holds 16 lanes (float on AVX-512) VF is a GCC vector. Elsewhere (AVX2: 8 floats, SSE2 and NEON: 4) it is a Split,
 // an array of register-wide GCC vectors with the same arithmetic: g++ (12) keeps a GCC vector wider than the
-// registers in memory and lowers its comparisons and selects lane by lane, with a branch per lane, which made the
-// kernel 12x slower on AVX2. Comparisons and selects of vectors go through lt, le, gt, ge and sel (a class cannot
-// overload ?:), on scalars they are the plain operators. Masks (VM) are 0 / -1 per lane. No intrinsics are needed;
-// those below are shortcuts guarded by the target's macros.
+// registers in memory and lowers its comparisons and selects lane by lane, with a branch per lane: on AVX2 the
+// kernel ran ~6x slower than with Split. Comparisons and selects of vectors go through lt, le, gt, ge and sel (a
+// class cannot overload ?:), on scalars they are the plain operators. Masks (VM) are 0 / -1 per lane. No
+// intrinsics are needed; those below are shortcuts guarded by the target's macros.
 #if defined(__AVX512F__)
 constexpr int REG_BYTES = 64;
 #elif defined(__AVX__)
@@ -944,7 +944,8 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
   const T lam = mid + sqrt_(max_(mid * mid - o.det, splat<T>(S(0.1))));
   o.radius = ceil_(S(3) * sqrt_(lam));
   const T u = o.mean2d[0], v = o.mean2d[1];
-  const M on_screen = gt(u + o.radius, S(0)) & lt(u - o.radius, S(cam.W)) & gt(v + o.radius, S(0)) & lt(v - o.radius, S(cam.H));
+  const M on_screen =
+      gt(u + o.radius, S(0)) & lt(u - o.radius, S(cam.W)) & gt(v + o.radius, S(0)) & lt(v - o.radius, S(cam.H));
   o.live = in_depth & positive & on_screen;
 
   const M first_shorter = lt(s[1], s[0]);
