@@ -436,10 +436,42 @@ inline VF<S> transpose_sum(const VF<S>* v) {
   }
 }
 
+#if defined(__AVX__)
+// In place, r[c][l] <- r[l][c] for 8 ymm registers of 8 floats: interleave pairs, then quadruples within each
+// 128-bit half, then swap the halves.
+inline void transpose8(__m256* r) {
+  __m256 t[8], u[8];
+  for (int i = 0; i < 4; ++i) {
+    t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+    t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+  }
+  for (int i = 0; i < 2; ++i) {
+    u[4 * i] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], _MM_SHUFFLE(1, 0, 1, 0));
+    u[4 * i + 1] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], _MM_SHUFFLE(3, 2, 3, 2));
+    u[4 * i + 2] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], _MM_SHUFFLE(1, 0, 1, 0));
+    u[4 * i + 3] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], _MM_SHUFFLE(3, 2, 3, 2));
+  }
+  for (int i = 0; i < 4; ++i) {
+    r[i] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x20);
+    r[i + 4] = _mm256_permute2f128_ps(u[i], u[i + 4], 0x31);
+  }
+}
+#endif
+
 // In place, v[c][l] <- v[l][c] for 16 vectors of 16 floats: four rounds, round k swapping bit k of the vector
 // index with bit k of the lane index (two-source shuffles, one instruction each on AVX-512).
 inline void transpose16(VF<float>* v) {
-#if !defined(__AVX512F__)  // VF is a Split: through memory
+#if defined(__AVX__) && !defined(__AVX512F__)  // VF is two ymm registers: four 8x8 blocks, the off-diagonal swapped
+  __m256 b[2][2][8];  // [row block][column block][row in block]
+  for (int a = 0; a < 2; ++a)
+    for (int c = 0; c < 2; ++c)
+      for (int i = 0; i < 8; ++i) b[a][c][i] = reinterpret_cast<__m256>(v[8 * a + i].p[c]);
+  for (int a = 0; a < 2; ++a)
+    for (int c = 0; c < 2; ++c) {
+      transpose8(b[a][c]);
+      for (int i = 0; i < 8; ++i) v[8 * c + i].p[a] = reinterpret_cast<decltype(v[0].p[0] + 0)>(b[a][c][i]);
+    }
+#elif !defined(__AVX512F__)  // VF is a Split: through memory
   float t[TILE][TILE];
   std::memcpy(t, v, sizeof(t));
   for (int r = 0; r < TILE; ++r)
@@ -465,6 +497,30 @@ inline void transpose16(VF<float>* v) {
       v[r | (1 << k)] = __builtin_shuffle(a, b, hi[k]);
     }
 #endif
+}
+
+// All 16 lanes from/to memory one register at a time: g++ may copy a Split in 16-byte pieces, and a register-wide
+// load of data just stored in pieces waits for the stores (store forwarding fails).
+template <typename S>
+inline VF<S> load_vf(const S* src) {
+  using R = decltype(reg(VF<S>{}, 0));
+  VF<S> v;
+  for (int k = 0; k < SplitInfo<VF<S>>::K; ++k) {
+    R r;
+    std::memcpy(&r, src + k * (sizeof(R) / sizeof(S)), sizeof(R));
+    if constexpr (is_split<VF<S>>)
+      v.p[k] = r;
+    else
+      v = r;
+  }
+  return v;
+}
+template <typename S>
+inline void store_vf(S* dst, const VF<S>& v) {
+  for (int k = 0; k < SplitInfo<VF<S>>::K; ++k) {
+    const auto r = reg(v, k);
+    std::memcpy(dst + k * (sizeof(r) / sizeof(S)), &r, sizeof(r));
+  }
 }
 
 bool profiling() {
@@ -717,6 +773,18 @@ inline T gather(const typename Num<T>::S* base, int64_t i0, int n, int64_t strid
       idx = _mm512_maskz_mov_epi32(valid, idx);  // lanes >= n read lane 0
       return reinterpret_cast<T>(_mm512_i32gather_ps(idx, p, 4));
     }
+#elif defined(__AVX2__)
+    if (stride * (TILE - 1) < (int64_t(1) << 31) / 4) {  // two gathers; lane by lane, each lane is a store and the
+      T v;                                               // vector load that follows stalls on them
+      const __m256i lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+      for (int k = 0; k < 2; ++k) {
+        const __m256i l = _mm256_add_epi32(lanes, _mm256_set1_epi32(8 * k));
+        const __m256i valid = _mm256_cmpgt_epi32(_mm256_set1_epi32(n), l);
+        const __m256i idx = _mm256_and_si256(valid, _mm256_mullo_epi32(l, _mm256_set1_epi32(static_cast<int>(stride))));
+        v.p[k] = reinterpret_cast<decltype(v.p[0] + 0)>(_mm256_i32gather_ps(p, idx, 4));
+      }
+      return v;
+    }
 #endif
     float lanes[TILE];
     for (int l = 0; l < TILE; ++l) lanes[l] = p[(l < n ? l : 0) * stride];
@@ -816,7 +884,7 @@ inline void gather_inputs(const Params<typename Num<T>::S>& P, int64_t i0, int n
       if (n == TILE && stride % TILE == 0) {  // 16 rows of whole vectors: load them and transpose (no gathers)
         for (int c0 = 0; c0 < ncol; c0 += TILE) {
           T block[TILE];
-          for (int l = 0; l < TILE; ++l) std::memcpy(&block[l], P.colors + (i0 + l) * stride + c0, sizeof(T));
+          for (int l = 0; l < TILE; ++l) block[l] = load_vf(P.colors + (i0 + l) * stride + c0);
           transpose16(block);
           for (int c = 0; c < TILE && c0 + c < 48; ++c) in.co[c0 + c] = block[c];
         }
@@ -1029,14 +1097,14 @@ inline int floor_div_clamped(S v, int lo, int hi) {
 template <typename S>
 inline void store_row(S* dst, const VF<S>& v, int n) {
   if (n == TILE)
-    std::memcpy(dst, &v, sizeof(v));
+    store_vf(dst, v);
   else
     std::memcpy(dst, &v, sizeof(S) * n);
 }
 template <typename S>
 inline void load_row(VF<S>& v, const S* src, int n) {
   if (n == TILE)
-    std::memcpy(&v, src, sizeof(v));
+    v = load_vf(src);
   else
     std::memcpy(&v, src, sizeof(S) * n);
 }
@@ -1132,48 +1200,55 @@ class RowLists {
   int cap_ = 0;
 };
 
-// out[c0 + c] = sum_j w[j] * feats[ids[j]][c0 + c] for NC channels, the sums held in registers.
-template <typename S, int NC>
-inline void blend_chunk(const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, int c0, VF<S>* out) {
+// out[c0 + c] = sum_j w[j] * x(j)[c0 + c] for NC channels, the sums held in registers. x(j)[c] is a scalar
+// (broadcast: a Gaussian's feature) or a VF (a row of an image).
+template <typename S, int NC, typename X>
+inline void weighted_sum_chunk(const VF<S>* w, int n, const X& x, int c0, VF<S>* out) {
   VF<S> acc[NC];
   for (int c = 0; c < NC; ++c) acc[c] = VF<S>{} + S(0);
   for (int j = 0; j < n; ++j) {
-    const S* f = feats + static_cast<int64_t>(F) * ids[j] + c0;
+    const auto xj = x(j);
     const VF<S> wj = w[j];
-    for (int c = 0; c < NC; ++c) acc[c] += wj * f[c];
+    for (int c = 0; c < NC; ++c) acc[c] += wj * xj[c0 + c];
   }
   for (int c = 0; c < NC; ++c) out[c0 + c] = acc[c];
 }
 
-// At most this many channels per chunk: their sums, the weight and one broadcast fit the vector registers (32 on
+// At most this many channels per chunk: their sums, the weight and one operand fit the vector registers (32 on
 // AVX-512 and NEON, 16 on AVX2 and SSE2; 16 channels measured best on AVX-512).
 #if defined(__AVX512F__)
-constexpr int BLEND_CHUNK = 16;
+constexpr int SUM_CHUNK = 16;
 #elif defined(__aarch64__)
-constexpr int BLEND_CHUNK = (32 - 3) / Lanes<float>::K;
+constexpr int SUM_CHUNK = (32 - 3) / Lanes<float>::K;
 #else
-constexpr int BLEND_CHUNK = (16 - 3) / Lanes<float>::K;
+constexpr int SUM_CHUNK = (16 - 3) / Lanes<float>::K;
 #endif
 
-template <typename S, int NC = BLEND_CHUNK>
-inline void blend_chunk_dispatch(int nc, const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, int c0,
-                                 VF<S>* out) {
+template <typename S, typename X, int NC = SUM_CHUNK>
+inline void weighted_sum_dispatch(int nc, const VF<S>* w, int n, const X& x, int c0, VF<S>* out) {
   if constexpr (NC > 0) {
-    if (nc == NC) return blend_chunk<S, NC>(w, ids, n, feats, F, c0, out);
-    return blend_chunk_dispatch<S, NC - 1>(nc, w, ids, n, feats, F, c0, out);
+    if (nc == NC) return weighted_sum_chunk<S, NC>(w, n, x, c0, out);
+    return weighted_sum_dispatch<S, X, NC - 1>(nc, w, n, x, c0, out);
   }
 }
 
-// out[c] = sum_j w[j] * feats[ids[j]][c] for all F channels, in as few register-sized chunks as possible.
-template <typename S>
-inline void blend_features(const VF<S>* w, const int32_t* ids, int n, const S* feats, int F, VF<S>* out) {
-  const int chunks = (F + BLEND_CHUNK - 1) / BLEND_CHUNK;
+// out[c] = sum_j w[j] * x(j)[c] for all F channels, in as few register-sized chunks as possible.
+template <typename S, typename X>
+inline void weighted_sums(const VF<S>* w, int n, int F, const X& x, VF<S>* out) {
+  const int chunks = (F + SUM_CHUNK - 1) / SUM_CHUNK;
   for (int k = 0, c0 = 0; k < chunks; ++k) {
     const int nc = (F - c0 + (chunks - k) - 1) / (chunks - k);  // chunks as even as possible
-    blend_chunk_dispatch<S>(nc, w, ids, n, feats, F, c0, out);
+    weighted_sum_dispatch<S>(nc, w, n, x, c0, out);
     c0 += nc;
   }
 }
+
+// Channel c of one tile row of a planar [F][TILE] block of rows.
+template <typename S>
+struct PlanarRow {
+  const VF<S>* p;
+  const VF<S>& operator[](int c) const { return p[c * TILE]; }
+};
 
 // Returns the ValueProblem bits and, when there are none, the images and the state the backward needs.
 template <typename S>
@@ -1365,23 +1440,34 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
         // stays stopped, and the only chain from one Gaussian to the next is one multiply. Below T_MIN its value
         // no longer matters; the floor keeps it out of the denormals. Lanes right of the image start stopped.
         V P = sel(in_tile, V{} + S(1), V{});
-        for (int j = 0; j < m; ++j) {
-          if ((j & 7) == 0 && !any_lane(ge(P, S(T_MIN)))) break;  // every pixel of the row is done
-          const int k = list[j];
-          const TileGaussian<S>& e = rows.gaussian(k);
-          const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
-          const V a = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
-          const Mk counts = le(t, S(0)) & ge(a, S(ALPHA_MIN));
-          const V Pn = sel(counts, P * (S(1) - a), P);
-          const Mk ok = counts & ge(Pn, S(T_MIN));
-          wbuf[n] = sel(ok, a * P, V{});
-          wid[n] = e.id;
-          n += any_lane(ok);
-          T_loop = sel(ok, Pn, T_loop);
-          last_loop = sel(ok, Mk{} + (k + 1), last_loop);
-          P = vmax(Pn, S(P_FLOOR));
+        // In groups of 8 Gaussians: their alphas first (independent, no branches, so their exp2 chains overlap),
+        // then the compositing.
+        constexpr int GROUP = 8;
+        for (int j0 = 0; j0 < m && any_lane(ge(P, S(T_MIN))); j0 += GROUP) {  // else every pixel is done
+          const int jn = std::min(GROUP, m - j0);
+          V alpha[GROUP];
+          Mk counts[GROUP];
+          for (int j = 0; j < jn; ++j) {
+            const int k = list[j0 + j];
+            const TileGaussian<S>& e = rows.gaussian(k);
+            const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
+            alpha[j] = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
+            counts[j] = le(t, S(0)) & ge(alpha[j], S(ALPHA_MIN));
+          }
+          for (int j = 0; j < jn; ++j) {
+            const int k = list[j0 + j];
+            const V a = alpha[j];
+            const V Pn = sel(counts[j], P * (S(1) - a), P);
+            const Mk ok = counts[j] & ge(Pn, S(T_MIN));
+            wbuf[n] = sel(ok, a * P, V{});
+            wid[n] = rows.gaussian(k).id;
+            n += any_lane(ok);
+            T_loop = sel(ok, Pn, T_loop);
+            last_loop = sel(ok, Mk{} + (k + 1), last_loop);
+            P = vmax(Pn, S(P_FLOOR));
+          }
         }
-        blend_features<S>(wbuf.data(), wid.data(), n, feats, F, acc.data());
+        weighted_sums<S>(wbuf.data(), n, F, [&](int j) { return feats + static_cast<int64_t>(F) * wid[j]; }, acc.data());
         const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
         // Copies, so that the loop's T and last stay in registers (their lanes are read one by one here).
         const V T = T_loop;
@@ -1551,15 +1637,27 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   int used_rows[TILE];
   V row_weight[TILE];
   int nused = 0;
-  // The rows it meets that have a pixel it may have contributed to, found for all 16 rows at once.
+  // The rows it meets that have a pixel it may have contributed to, found for all 16 rows at once; their
+  // exponentials first, in a loop without branches, so that the rows' exp2 chains overlap instead of each
+  // waiting behind the previous row's branch.
+  int hit_rows[TILE];
+  V hit_t[TILE], hit_e[TILE];
+  int nhit = 0;
   for (uint32_t rows = lane_bits(rows_hit(g, ts.rowv, ts.centre_y, ts.y0, ts.px[0], ts.px[ts.tw - 1]) &
                                  lt(Mk{} + kk, ts.row_last));
        rows != 0; rows &= rows - 1) {
     const int r = __builtin_ctz(rows);
     const S dy = S(ts.y0 + r) + S(0.5) - my;
-    const S dy2 = dy * dy;
     const V t = quad.eval(dx, quad.row_b(dy), quad.row_c(dy));
-    const V e = vexp2(vmax(t, S(EXP2_FLOOR)));
+    hit_rows[nhit] = r;
+    hit_t[nhit] = t;
+    hit_e[nhit++] = vexp2(vmax(t, S(EXP2_FLOOR)));
+  }
+  for (int h = 0; h < nhit; ++h) {
+    const int r = hit_rows[h];
+    const S dy = S(ts.y0 + r) + S(0.5) - my;
+    const S dy2 = dy * dy;
+    const V t = hit_t[h], e = hit_e[h];
     const V ae = op * e;
     const V a = vmin(ae, S(ALPHA_MAX));
     const Mk ok = le(t, S(0)) & ge(a, S(ALPHA_MIN)) & lt(kv, ts.last[r]);
@@ -1597,18 +1695,8 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   acc[3] = -sum_xy;
   acc[4] = S(-0.5) * sum_yy;
   acc[5] = sum_op;
-  // d/d(feature) = sum over its pixels of weight x upstream gradient; with F fixed, the F sums stay in registers.
-  V dfeat_reg[NF > 0 ? NF : 1];
-  V* dfeat = NF > 0 ? dfeat_reg : acc + GRAD_GEOM;
-  for (int ch = 0; ch < F; ++ch) dfeat[ch] = zero;
-  for (int i = 0; i < nused; ++i) {
-    const V w = row_weight[i];
-    const V* gpr = ts.gpix + used_rows[i];
-#pragma GCC unroll 32
-    for (int ch = 0; ch < F; ++ch) dfeat[ch] += w * gpr[ch * TILE];
-  }
-  if constexpr (NF > 0)
-    for (int ch = 0; ch < NF; ++ch) acc[GRAD_GEOM + ch] = dfeat_reg[ch];
+  // d/d(feature) = sum over its pixels of weight x upstream gradient.
+  weighted_sums<S>(row_weight, nused, F, [&](int i) { return PlanarRow<S>{ts.gpix + used_rows[i]}; }, acc + GRAD_GEOM);
   return true;
 }
 
@@ -1807,7 +1895,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
             T block[TILE];
             for (int c = 0; c < TILE; ++c) block[c] = any && c0 + c < ncoef ? sel(keep, gr.dco[c0 + c], T{} + S(0)) : T{} + S(0);
             transpose16(block);
-            for (int l = 0; l < L; ++l) std::memcpy(dcolors + (i0 + l) * KC + c0, &block[l], sizeof(T));
+            for (int l = 0; l < L; ++l) store_vf(dcolors + (i0 + l) * KC + c0, block[l]);
           }
           colors_done = true;
         }
