@@ -64,6 +64,17 @@ def test_l_splits_touching_objects_of_one_colour() -> None:
         assert max(iou(m, gt == k) for m in masks) >= 0.85
 
 
+def test_l_splits_an_object_behind_another_of_its_width() -> None:
+    # An orange box standing above and behind another of about its width: their union has no narrow place for
+    # the distance-transform watershed to cut at, only two concavities where the outlines meet (the generator
+    # without the cut between concavities gave one l mask: IoU 0.37 and 0.63).
+    orange = (235, 130, 30)
+    img, gt = _boxes_on_floor(0, [(slice(40, 115), slice(125, 200), orange, 0.85), (slice(100, 200), slice(110, 190), orange, 1.0)])
+    masks = ClassicMaskGenerator().generate(img)["l"]
+    for k in range(2):
+        assert max(iou(m, gt == k) for m in masks) >= 0.85
+
+
 def test_l_keeps_an_object_whole_when_another_hides_its_middle() -> None:
     # The visible part of the back box is two blobs joined along its top edge, but the box in front fills the
     # gap between them, so it is one occluded object (without that test it is cut in two: IoU 0.49).

@@ -9,7 +9,9 @@ m, l: the s regions merged over their region adjacency graph (skimage.graph) by 
    it.
 l, then: colour cannot tell touching objects of one colour apart (on the synthetic scenes the image gradient on
    their boundary is hardly stronger than inside their texture), so l regions whose shape is clearly two convex
-   blobs side by side are split (see `_split_blobs`).
+   blobs are split (see `_split_blobs`): at the narrow places of the region (watershed of its distance
+   transform), or along the straight line between two concavities of its outline, which also finds an object
+   standing behind another of its width, where the region has no narrow place.
 Every level is a partition of the image, so its masks are disjoint; regions smaller than `min_area` (a fraction
 of the image) are left out.
 """
@@ -29,9 +31,11 @@ from langsurf.models.base import fit_within
 
 # Splitting l regions; hull deficiency = area of a region's convex hull that the region does not cover:
 SPLIT_AREA = (0.003, 0.2)  # only regions of this share of the image are tried; larger ones are background
+SPLIT_MIN_DEFICIENCY = 0.02  # regions whose deficiency is below this share of their area are not tried
 SPLIT_CONVEX = 0.1  # a region (or a union of parts) whose deficiency is below this share of its area is convex
+SPLIT_DEPTH = 2.0  # concavities of a region's outline at least this deep (pixels) are ends of candidate cuts
 SPLIT_GAIN = 0.5  # the parts' total hull deficiency must be at most this share of the region's
-SPLIT_OCCLUDED = 0.3  # at most this share of the region's hull deficiency may lie on other object-sized regions
+SPLIT_OCCLUDED = 0.5  # at most this share of the region's hull deficiency may lie on other object-sized regions
 
 
 class ClassicMaskGenerator:
@@ -160,13 +164,17 @@ def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
     """labels [H, W] int -> the same partition with two-blob regions split into their convex parts.
 
     The objects this generator is for (and most objects) look convex, so a region that is clearly not convex
-    but falls into a few convex parts when cut at its narrow places is most likely several objects: each region
-    of `min_px` to `max_px` pixels whose convex-hull deficiency is at least SPLIT_CONVEX of its area is cut into
-    the watershed basins of its distance transform (one per maximum of height >= 1 px), adjacent basins are
-    merged back while their union stays convex, and the cut is kept if it removes at least 1 - SPLIT_GAIN of the
-    deficiency. An object partly hidden behind another looks the same, but there the missing part of its hull
-    is covered by the object in front: a cut is dropped when more than SPLIT_OCCLUDED of the deficiency lies on
-    other regions of object size (the floor or a wall around two touching objects is larger than `max_px`).
+    but falls into convex parts when cut is most likely several objects. Each region of `min_px` to `max_px`
+    pixels whose convex-hull deficiency is at least SPLIT_MIN_DEFICIENCY of its area gets two candidate cuts:
+    along the straight line between two concavities of its outline at least SPLIT_DEPTH deep (the pair whose
+    two sides are the most convex; an object behind another of about its width, where the region has no narrow
+    place), and, where the deficiency is at least SPLIT_CONVEX of the area, into the watershed basins of its
+    distance transform (one per maximum of height >= 1 px), adjacent basins merged back while their union stays
+    convex (several blobs joined at narrow places). The candidate with the lower total deficiency is kept if
+    every part has at least `min_px` pixels and the cut removes at least 1 - SPLIT_GAIN of the deficiency. An
+    object partly hidden behind another looks the same, but there the missing part of its hull is covered by the
+    object in front: a cut is dropped when more than SPLIT_OCCLUDED of the deficiency lies on other regions of
+    object size (the floor or a wall around two touching objects is larger than `max_px`).
     """
     out = labels.copy()
     next_id = int(labels.max()) + 1
@@ -176,12 +184,19 @@ def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
             continue
         region = np.pad(labels[box] == r, 1)  # [h + 2, w + 2]: the image border counts as the region's edge
         deficiency = _deficiency(region)
-        if deficiency < SPLIT_CONVEX * sizes[r]:
+        if deficiency < SPLIT_MIN_DEFICIENCY * sizes[r]:
             continue
-        parts = _convex_parts(region)  # [h + 2, w + 2] ids 0..K-1, -1 outside
-        if parts.max() < 1 or np.bincount(parts[region]).min() < min_px:
-            continue
-        if sum(_deficiency(parts == i) for i in range(parts.max() + 1)) > SPLIT_GAIN * deficiency:
+        candidates = [_concavity_cut(region, min_px)]
+        if deficiency >= SPLIT_CONVEX * sizes[r]:
+            candidates.append(_convex_parts(region))
+        best, best_deficiency = None, SPLIT_GAIN * deficiency
+        for parts in candidates:  # [h + 2, w + 2] ids 0..K-1, -1 outside; or None
+            if parts is None or parts.max() < 1 or np.bincount(parts[region]).min() < min_px:
+                continue
+            total = sum(_deficiency(parts == i) for i in range(parts.max() + 1))
+            if total <= best_deficiency:
+                best, best_deficiency = parts, total
+        if best is None:
             continue
         gap = convex_hull_image(region[1:-1, 1:-1]) & ~region[1:-1, 1:-1]
         around = labels[box][gap]
@@ -189,11 +204,54 @@ def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
         if object_sized.sum() > SPLIT_OCCLUDED * gap.sum():
             continue
         view = out[box]
-        parts = parts[1:-1, 1:-1]
-        for i in range(1, parts.max() + 1):
-            view[parts == i] = next_id
+        best = best[1:-1, 1:-1]
+        for i in range(1, best.max() + 1):
+            view[best == i] = next_id
             next_id += 1
     return out
+
+
+def _concavity_cut(region: np.ndarray, min_px: int) -> np.ndarray | None:
+    """region [h, w] bool (False on its border) -> [h, w] int: 0 and 1 on the two sides of the best straight cut
+    between two concavities of its outline (SPLIT_DEPTH deep or more), -1 outside; None if there is no such cut.
+
+    A cut must run inside the region (90% of its pixels) and leave two pieces of at least `min_px` pixels; of
+    those, the one whose sides have the least total hull deficiency is returned. The pixels of the cut line (and
+    any crumbs it cuts off) go to the nearest of the two pieces.
+    """
+    contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=cv2.contourArea)  # [N, 1, 2] (x, y)
+    if len(contour) < 8:
+        return None
+    try:
+        defects = cv2.convexityDefects(contour, cv2.convexHull(contour, returnPoints=False))
+    except cv2.error:  # a self-touching outline
+        return None
+    if defects is None:
+        return None
+    defects = defects.reshape(-1, 4)  # [D, 4] start, end, farthest point (contour indices), depth * 256
+    points = contour[defects[defects[:, 3] >= SPLIT_DEPTH * 256, 2], 0]  # [D', 2] the concavities (x, y)
+    best, best_deficiency = None, np.inf
+    for i in range(len(points)):
+        for j in range(i + 1, len(points)):
+            line = np.zeros(region.shape, np.uint8)
+            cv2.line(line, tuple(points[i].tolist()), tuple(points[j].tolist()), 1, 1)
+            line = line.astype(bool)
+            if (line & region).sum() < 0.9 * line.sum():
+                continue
+            pieces, n = ndi.label(region & ~line)  # 4-connected: an 8-connected line separates them
+            if n < 2:
+                continue
+            big = np.argsort(np.bincount(pieces.ravel())[1:])[::-1][:2] + 1  # the two largest pieces
+            if (pieces == big[1]).sum() < min_px:
+                continue
+            seeds = np.where(pieces == big[0], 1, np.where(pieces == big[1], 2, 0))
+            nearest = ndi.distance_transform_edt(seeds == 0, return_distances=False, return_indices=True)
+            parts = np.where(region, seeds[nearest[0], nearest[1]] - 1, -1)
+            total = _deficiency(parts == 0) + _deficiency(parts == 1)
+            if total < best_deficiency:
+                best, best_deficiency = parts, total
+    return best
 
 
 def _convex_parts(region: np.ndarray) -> np.ndarray:
