@@ -774,8 +774,9 @@ inline T gather(const typename Num<T>::S* base, int64_t i0, int n, int64_t strid
       return reinterpret_cast<T>(_mm512_i32gather_ps(idx, p, 4));
     }
 #elif defined(__AVX2__)
-    if (stride * (TILE - 1) < (int64_t(1) << 31) / 4) {  // two gathers; lane by lane, each lane is a store and the
-      T v;                                               // vector load that follows stalls on them
+    // Two gathers; built lane by lane, each lane is a store and the vector load that follows stalls on them.
+    if (stride * (TILE - 1) < (int64_t(1) << 31) / 4) {
+      T v;
       const __m256i lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
       for (int k = 0; k < 2; ++k) {
         const __m256i l = _mm256_add_epi32(lanes, _mm256_set1_epi32(8 * k));
@@ -1467,7 +1468,8 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
             P = vmax(Pn, S(P_FLOOR));
           }
         }
-        weighted_sums<S>(wbuf.data(), n, F, [&](int j) { return feats + static_cast<int64_t>(F) * wid[j]; }, acc.data());
+        const auto features_of = [&](int j) { return feats + static_cast<int64_t>(F) * wid[j]; };
+        weighted_sums<S>(wbuf.data(), n, F, features_of, acc.data());
         const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
         // Copies, so that the loop's T and last stay in registers (their lanes are read one by one here).
         const V T = T_loop;
