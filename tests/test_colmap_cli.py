@@ -1,5 +1,6 @@
 """`langsurf colmap` through the CLI: bad input is one line and exit 2 with nothing written; reruns are cached."""
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -169,6 +170,13 @@ def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch,
     cv2.imwrite(str(tmp_path / "images" / "0000.jpg"), np.full((48, 64, 3), 7, np.uint8))
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
     assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    # A scene.h5 without image digests (an older one) cannot be checked: it is remade, with digests.
+    scene = scene_format.read(tmp_path / "scene.h5")
+    undigested = dataclasses.replace(scene, images=[dataclasses.replace(im, sha256=None) for im in scene.images])
+    scene_format.write(tmp_path / "scene.h5", undigested, scene.provenance["inputs"], scene.provenance["options"])
+    code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert all(im.sha256 for im in scene_format.read(tmp_path / "scene.h5").images)
 
 
 def test_model_with_implausible_focal_length_is_rejected(tmp_path) -> None:

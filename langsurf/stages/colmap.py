@@ -205,14 +205,15 @@ def _up_to_date(
 ) -> Scene | None:
     """The existing scene if it was made from the same inputs with the same options and its images are unchanged.
 
-    The images it points to can be copies (undistorted/images), so they are checked against their own digests.
+    The images it points to can be copies (undistorted/images), so they are checked against their own digests;
+    a scene that recorded none (an older scene.h5) cannot be checked, so it is remade.
     """
     same = scene.provenance["inputs"] == inputs and scene.provenance["options"] == options
     if not same or not (scene_path.parent / scene.image_dir).is_dir():
         return None
     for i, im in enumerate(scene.images):
         path = scene.image_path(scene_path.parent, i)
-        if im.sha256 and not (path.is_file() and digest(path) == im.sha256):
+        if not (im.sha256 and path.is_file() and digest(path) == im.sha256):
             return None
     return scene
 
