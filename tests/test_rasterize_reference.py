@@ -273,6 +273,15 @@ def test_one_bad_value_in_a_large_float32_set_raises(tensor: str, index: tuple, 
         rasterize(**g, camera=cam, sh_degree=1, backend=backend)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_large_finite_values_whose_sum_overflows_are_accepted(backend: str) -> None:
+    g = gaussians([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0]], [[0.1] * 3] * 2, [0.5, 0.5], [[1.0, 1.0, 1.0]] * 2)
+    g = {k: v.float() for k, v in g.items()}
+    channels = torch.full((2, 1), 3e38)  # finite float32; their float32 sum is inf
+    out = rasterize(**g, channels=channels, camera=RenderCamera(torch.eye(4), camera().K.float(), W, H), backend=backend)
+    assert out.channels.shape[-1] == 1
+
+
 def test_bad_camera_and_options_raise() -> None:
     bad_focal = camera()
     bad_focal.K[0, 0] = 0.0

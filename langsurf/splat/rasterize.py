@@ -206,7 +206,7 @@ def _value_problems(
     """The problem bits of `_VALUE_ERRORS` for these inputs, from one reduction each and a single device sync."""
     tensors = [means, quats, scales, opacities, colors, channels if channels is not None else means[:0], background]
     with torch.no_grad():
-        stats = [t.sum() for t in tensors]  # NaN and inf survive a sum
+        stats = [(t * 0).sum() for t in tensors]  # 0 unless t holds a NaN or inf (a plain sum can overflow)
         if means.shape[0] > 0:
             stats += [scales.min(), *torch.aminmax(opacities), (quats * quats).matmul(quats.new_ones(4)).min()]
         values = torch.stack([v.to(torch.float64) for v in stats]).tolist()
