@@ -7,7 +7,8 @@
 This machine's speed drifts by 20% or more from minute to minute, so two runs of bench/rasterizer.py cannot tell
 a 5% change from noise. Here both builds render the same scene (bench/rasterizer.py's) in turns, A then B, and
 the ratio B/A is taken per pair of calls, so drifts slower than one call cancel. Calls go straight to the
-kernel's forward and backward (no autograd, no input checks in Python); the upstream gradients are planar.
+kernel's forward and backward (no autograd, no input checks in Python); the upstream gradients are laid out as
+a loss on the [H, W, C] outputs gives them (--layout interleaved), or planar.
 Prints, per pass, the median and the 20th percentile of each build's times and of the ratios.
 """
 
@@ -74,6 +75,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=60)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--layout", choices=("interleaved", "planar"), default="interleaved",
+                    help="upstream gradients as a loss on the [H, W, C] outputs gives them (interleaved), or planar")
     args = ap.parse_args()
     keep_freed_memory()
     if args.threads:
@@ -90,6 +93,8 @@ def main() -> int:
     # color [3, H, W], channels [C, H, W], alpha, depth, normal [3, H, W], plane distance
     upstream = [torch.randn(shape, generator=g) for shape in
                 [(3, height, width), (extra, height, width), (height, width), (height, width), (3, height, width), (height, width)]]  # fmt: skip
+    if args.layout == "interleaved":  # [H, W, C] memory seen as [C, H, W]
+        upstream = [u.permute(1, 2, 0).contiguous().permute(2, 0, 1) if u.dim() == 3 else u for u in upstream]
 
     times: dict[tuple[int, str], list[float]] = {(i, p): [] for i in range(2) for p in ("forward", "backward")}
     for run in range(args.warmup + args.runs):
