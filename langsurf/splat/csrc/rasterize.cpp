@@ -1630,10 +1630,12 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
   const V dx = ts.px - mx;
   const Mk kv = Mk{} + kk;
-  // Per-lane sums over the rows of dp times dx, dy, dx^2, dx dy, dy^2 (dp = d/d(power)), and of e dalpha: the
-  // screen-space gradients follow from them once per Gaussian.
+  // Per-lane sums over the rows of dp, dy dp and dy^2 dp (dp = d/d(power)), and of e dalpha: the screen-space
+  // gradients follow from them once per Gaussian. A lane's dx is the same on every row, so the sums of dx dp,
+  // dx^2 dp and dx dy dp are dx and dx^2 times these, formed once: three fewer accumulators live through the
+  // rows (on AVX2 they took 6 of the 16 registers, and the loop spilled).
   const V zero = V{} + S(0);
-  V sum_x = zero, sum_y = zero, sum_xx = zero, sum_xy = zero, sum_yy = zero, sum_op = zero;
+  V sum_dp = zero, sum_ydp = zero, sum_yydp = zero, sum_op = zero;
   // The rows it contributes to and its blending weight on each: the feature gradients are summed from them
   // after the rows (F accumulators live through the rows would not fit in registers).
   int used_rows[TILE];
@@ -1681,21 +1683,19 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
     ts.T[r] = Tb;
     const Mk unclamped = le(ae, S(ALPHA_MAX));
     const V dp = sel(unclamped, aa * dal, zero);  // d/d(power)
-    const V xdp = dx * dp;
-    sum_x += xdp;
-    sum_xx += dx * xdp;
-    sum_xy += dy * xdp;
-    sum_y += dy * dp;
-    sum_yy += dy2 * dp;
+    sum_dp += dp;
+    sum_ydp += dy * dp;
+    sum_yydp += dy2 * dp;
     sum_op += sel(unclamped, e * dal, zero);
   }
   if (nused == 0) return false;
   // power = -(A dx^2 + C dy^2) / 2 - B dx dy, dx = px - mx, dy = py - my
-  acc[0] = A * sum_x + B * sum_y;
-  acc[1] = Cc * sum_y + B * sum_x;
-  acc[2] = S(-0.5) * sum_xx;
-  acc[3] = -sum_xy;
-  acc[4] = S(-0.5) * sum_yy;
+  const V sum_x = dx * sum_dp;
+  acc[0] = A * sum_x + B * sum_ydp;
+  acc[1] = Cc * sum_ydp + B * sum_x;
+  acc[2] = S(-0.5) * (dx * sum_x);
+  acc[3] = -(dx * sum_ydp);
+  acc[4] = S(-0.5) * sum_yydp;
   acc[5] = sum_op;
   // d/d(feature) = sum over its pixels of weight x upstream gradient.
   weighted_sums<S>(row_weight, nused, F, [&](int i) { return PlanarRow<S>{ts.gpix + used_rows[i]}; }, acc + GRAD_GEOM);
