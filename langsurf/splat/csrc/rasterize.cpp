@@ -1632,8 +1632,8 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   const Mk kv = Mk{} + kk;
   // Per-lane sums over the rows of dp, dy dp and dy^2 dp (dp = d/d(power)), and of e dalpha: the screen-space
   // gradients follow from them once per Gaussian. A lane's dx is the same on every row, so the sums of dx dp,
-  // dx^2 dp and dx dy dp are dx and dx^2 times these, formed once: three fewer accumulators live through the
-  // rows (on AVX2 they took 6 of the 16 registers, and the loop spilled).
+  // dx^2 dp and dx dy dp are dx and dx^2 times these, formed once: four accumulators live through the rows, not
+  // six (on AVX2 each takes two of the 16 vector registers).
   const V zero = V{} + S(0);
   V sum_dp = zero, sum_ydp = zero, sum_yydp = zero, sum_op = zero;
   // The rows it contributes to and its blending weight on each: the feature gradients are summed from them
