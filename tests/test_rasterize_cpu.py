@@ -200,7 +200,7 @@ def _fit(backend: str, steps: int = 25) -> list[float]:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     return losses
 
 
