@@ -60,7 +60,9 @@ class _RichProgress:
 
 
 def _fmt(v: Any) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
+    if isinstance(v, float):  # non-finite means unknown here, as the JSON's null does
+        return f"{v:.4g}" if math.isfinite(v) else "unknown"
+    return str(v)
 
 
 @contextlib.contextmanager
