@@ -192,7 +192,8 @@ def test_means2d_grad_is_the_screen_space_gradient(backend: str) -> None:
     value, out = loss(13.3)
     value.backward()
     eps = 1e-5
-    numeric = (loss(13.3 + eps)[0] - loss(13.3 - eps)[0]) / (2 * eps)
+    with torch.no_grad():
+        numeric = (loss(13.3 + eps)[0] - loss(13.3 - eps)[0]) / (2 * eps)
     assert out.means2d.grad is not None
     assert float(out.means2d.grad[:, 0].sum()) == pytest.approx(float(numeric), rel=1e-5)
     assert float(out.means2d.grad.abs().max()) > 0
