@@ -78,6 +78,23 @@ def make_camera(width: int, height: int) -> RenderCamera:
     return RenderCamera(torch.eye(4), K, width, height)
 
 
+def kernel_call(n: int, width: int, height: int, channels: int, layout: str = "interleaved") -> tuple[tuple, list[torch.Tensor]]:
+    """Arguments of the cpu kernel's forward on the benchmark scene, and fixed random upstream gradients for its
+    backward: color [3, H, W], channels [C - 3, H, W], alpha, depth, normal [3, H, W], plane distance, laid out as
+    a loss on [H, W, C] outputs gives them ("interleaved", as in training) or "planar"."""
+    scene, cam = make_scene(n), make_camera(width, height)
+    extra = channels - 3
+    inputs = (scene["means"], scene["quats"], scene["scales"], scene["opacities"], scene["sh"],
+              scene["channels"][:, :extra].contiguous(), torch.zeros(3), cam.viewmat, cam.K, width, height,
+              float(cam.near), float(cam.far), 3)  # fmt: skip
+    g = torch.Generator().manual_seed(1)
+    shapes = [(3, height, width), (extra, height, width), (height, width), (height, width), (3, height, width), (height, width)]
+    upstream = [torch.randn(shape, generator=g) for shape in shapes]
+    if layout == "interleaved":  # [H, W, C] memory seen as [C, H, W]
+        upstream = [u.permute(1, 2, 0).contiguous().permute(2, 0, 1) if u.dim() == 3 else u for u in upstream]
+    return inputs, upstream
+
+
 def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, runs: int, warmup: int) -> dict:
     params = {k: v.clone().requires_grad_() for k, v in scene.items()}
     extra = params["channels"][:, : channels - 3] if channels > 3 else None

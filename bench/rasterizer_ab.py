@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
-from rasterizer import make_camera, make_scene
+from rasterizer import kernel_call
 
 from langsurf.runtime import keep_freed_memory
 from langsurf.splat._cpu import _BASE_FLAGS, _cache_dir, _native_flags
@@ -84,17 +84,7 @@ def main() -> int:
     kernels = [build(source_text(args.a)), build(source_text(args.b))]
 
     width, height = map(int, args.size.split("x"))
-    scene, cam = make_scene(args.n), make_camera(width, height)
-    extra = args.channels - 3
-    inputs = (scene["means"], scene["quats"], scene["scales"], scene["opacities"], scene["sh"],
-              scene["channels"][:, :extra].contiguous(), torch.zeros(3), cam.viewmat, cam.K, width, height,
-              float(cam.near), float(cam.far), 3)  # fmt: skip
-    g = torch.Generator().manual_seed(1)
-    # color [3, H, W], channels [C, H, W], alpha, depth, normal [3, H, W], plane distance
-    upstream = [torch.randn(shape, generator=g) for shape in
-                [(3, height, width), (extra, height, width), (height, width), (height, width), (3, height, width), (height, width)]]  # fmt: skip
-    if args.layout == "interleaved":  # [H, W, C] memory seen as [C, H, W]
-        upstream = [u.permute(1, 2, 0).contiguous().permute(2, 0, 1) if u.dim() == 3 else u for u in upstream]
+    inputs, upstream = kernel_call(args.n, width, height, args.channels, args.layout)
 
     times: dict[tuple[int, str], list[float]] = {(i, p): [] for i in range(2) for p in ("forward", "backward")}
     for run in range(args.warmup + args.runs):
