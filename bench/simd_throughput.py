@@ -8,7 +8,7 @@ times, on one thread:
 - fused multiply-adds on 10 independent chains (enough to hide the FMA latency), for 512-bit (16 floats, where
   the CPU has AVX-512), 256-bit (8 floats, AVX2) and scalar floats: ns per instruction and float FMAs per ns.
 The tile phases of the rasterizer run about 50 (forward) to 100 (backward, C = 12) vector instructions per
-Gaussian and tile row, so ns per 512-bit instruction times those counts is the floor of their time.
+Gaussian and 4x4 pixel block, so ns per 512-bit instruction times those counts is the floor of their time.
 """
 
 from __future__ import annotations

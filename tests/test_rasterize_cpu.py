@@ -207,7 +207,7 @@ def _fit(backend: str, steps: int = 25) -> list[float]:
 @pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="builds for generic x86-64")
 def test_portable_build_matches_native() -> None:
     """The kernel built for generic x86-64 (SSE2: 16 lanes as 4 registers) gives the native build's outputs and
-    gradients: the native build covers AVX-512 (one register per row) or AVX2 (two), this the narrowest path."""
+    gradients: the native build covers AVX-512 (one register per 4x4 block) or AVX2 (two), this the narrowest path."""
     portable = _cpu._build("rasterize.cpp", ["-march=x86-64"])
     native = _cpu.extension()
     p, cam = random_scene(300, 5, torch.float32, sh_degree=3, channels=6, width=70, height=50)

@@ -7,12 +7,13 @@
 //                   SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
 //                   filled in depth order (parallel over runs of the sorted Gaussians, each with its cursors)
-//   3. rasterize    per 16x16 tile (parallel, dynamic): the tile's Gaussians copied into a contiguous array
-//                   with their exponent's per-row coefficients, and per-row lists of those whose alpha >= 1/255
-//                   ellipse meets the row (all 16 rows tested at once, rows_hit); a tile row (16 pixels) is one
-//                   VF (one AVX-512 register, two AVX2 ones, four SSE2 or NEON ones), composited branch-free,
-//                   then its features blended in registers; images are planar [channels, H, W]
-//   backward: the same tiles back to front (per Gaussian, the rows it meets found at once, its gradient sums in
+//   3. rasterize    per 16x16 tile (parallel, dynamic), as 16 blocks of 4x4 pixels (TileFrame): the tile's
+//                   Gaussians copied into a contiguous array, and per-block lists of those whose alpha >= 1/255
+//                   ellipse meets a pixel of the block (blocks_hit); a block is one VF (one AVX-512 register, two
+//                   AVX2 ones, four SSE2 or NEON ones), composited branch-free, then its features blended in
+//                   registers; the tile's outputs are buffered and streamed out a tile row at a time; images are
+//                   planar [channels, H, W]
+//   backward: the same tiles back to front (per Gaussian, the blocks it meets found at once, its gradient sums in
 //   registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
 //   Gaussian (16 per step) the backward of the projection, SH and geometry down to means, quats, scales,
 //   opacities, colours.
@@ -68,7 +69,7 @@ constexpr double SH_C2[5] = {1.0925484305920792, -1.0925484305920792, 0.31539156
 constexpr double SH_C3[7] = {-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
                              -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
 
-// A tile row (16 pixels), or 16 Gaussians in the projection, is one VF<S> of 16 lanes. Where one vector register
+// A block of 4x4 pixels, or 16 Gaussians in the projection, is one VF<S> of 16 lanes. Where one vector register
 // holds 16 lanes (float on AVX-512) VF is a GCC vector. Elsewhere (AVX2: 8 floats, SSE2 and NEON: 4) it is a Split,
 // an array of register-wide GCC vectors with the same arithmetic: g++ (12) keeps a GCC vector wider than the
 // registers in memory and lowers its comparisons and selects lane by lane, with a branch per lane: on AVX2 the
@@ -267,21 +268,16 @@ inline VF<double> vexp2(VF<double> t) {
 }
 
 // A Gaussian's exponent in base 2, log2(e) * power = qa dx^2 + qb dx dy + qc dy^2 with (dx, dy) = pixel - mean,
-// evaluated on a row as (qa dx + b) dx + c, b and c from the row's dy: per pixel two FMAs. The forward and the
-// backward both evaluate it through this, so both see the same alphas.
+// evaluated as (qa dx + qb dy) dx + qc dy^2 on a 4x4 block of pixels (one per lane). The forward and the backward
+// both evaluate it through this, so both see the same alphas.
 template <typename S>
 struct Quadratic {
   S qa, qb, qc;
   static Quadratic of_conic(S A, S B, S Cc) { return {S(-0.5 * LOG2E) * A, S(-LOG2E) * B, S(-0.5 * LOG2E) * Cc}; }
-  template <typename T>  // one row (S) or one row per lane (VF<S>)
-  T row_b(T dy) const {
-    return qb * dy;
+  VF<S> eval(const VF<S>& dx, const VF<S>& dy) const {
+    const VF<S> b = qb * dy, c = qc * (dy * dy);
+    return (qa * dx + b) * dx + c;
   }
-  template <typename T>
-  T row_c(T dy) const {
-    return qc * (dy * dy);
-  }
-  VF<S> eval(const VF<S>& dx, S b, S c) const { return (qa * dx + b) * dx + c; }
 };
 
 // Lane-wise max and min of finite values (and a scalar): one instruction where AVX has it (vmaxps returns its
@@ -312,7 +308,7 @@ inline VF<S> vmin(VF<S> a, S b) {
 
 // 1 / x for x in [0.01, 1]: AVX-512's 14-bit estimate plus one Newton step (float rounding), or AVX's 12-bit one
 // plus one step (relative error ~2e-7), where the target has them; a division takes the divider ~8 cycles per
-// vector, and the backward does one per Gaussian per row.
+// vector, and the backward does one per Gaussian per block.
 inline VF<float> vrecip(VF<float> x) {
 #if defined(__AVX512F__)
   const VF<float> r = reinterpret_cast<VF<float>>(_mm512_rcp14_ps(reinterpret_cast<__m512>(x)));
@@ -375,15 +371,64 @@ inline VM<S> row_hits_ellipse(VF<S> centre, VF<S> half2, S first, S last) {
   return ~((gt(left, S(0)) & gt(left * left, h2)) | (gt(right, S(0)) & gt(right * right, h2)) | lt(half2, S(-1e-4)));
 }
 
-// Which of a tile's 16 rows (one per lane: row index rowv, pixel centre y centre_y) lie within ey of the centre of
-// the Gaussian g (a GEOM record) and have a chord of its ellipse that meets the pixel centres first..last.
+// A tile's pixels as 16 blocks of 4x4, one VF each: block b covers columns 4 (b % 4) .. +3 and rows 4 (b / 4) .. +3
+// of the tile, its lane l the pixel (l % 4, l / 4) of the block. On the benchmark scene a Gaussian's footprint
+// meets a third fewer 4x4 blocks than 16x1 rows (229k block hits against 356k row hits at 30k Gaussians,
+// 320x240), and a hit costs about the same vector work either way.
+constexpr int BLOCK = 4;
 template <typename S>
-inline VM<S> rows_hit(const S* g, const VF<S>& rowv, const VF<S>& centre_y, int y0, S first, S last) {
+struct TileFrame {
+  int x0 = 0, y0 = 0, tw = 0, th = 0;
+  VF<S> px[TILE], py[TILE];  // per block: the pixel centres of its lanes
+  VM<S> inside[TILE];  // per block: its lanes inside the image
+  int bw[TILE], bh[TILE];  // per block: its columns and rows inside the image (0 if none)
+  VF<S> centre_y;  // lane r: the pixel centre y of row r of the tile
+  VF<S> rowv, lane_u, lane_v;  // lane l: l, l % 4 and l / 4
+  VM<S> lane_bit;  // lane l: 1 << l
+
+  TileFrame() {
+    for (int l = 0; l < TILE; ++l) rowv[l] = S(l), lane_u[l] = S(l % BLOCK), lane_v[l] = S(l / BLOCK), lane_bit[l] = 1 << l;
+  }
+  // Whole vectors only: setting lanes one at a time through memory stalls on every read of the vector after.
+  void set(int x0_, int y0_, int tw_, int th_) {
+    x0 = x0_, y0 = y0_, tw = tw_, th = th_;
+    for (int b = 0; b < TILE; ++b) {
+      const int bx = BLOCK * (b % BLOCK), by = BLOCK * (b / BLOCK);
+      bw[b] = std::max(0, std::min(BLOCK, tw - bx)), bh[b] = std::max(0, std::min(BLOCK, th - by));
+      px[b] = lane_u + (S(x0 + bx) + S(0.5)), py[b] = lane_v + (S(y0 + by) + S(0.5));
+      inside[b] = lt(lane_u, S(bw[b])) & lt(lane_v, S(bh[b]));
+    }
+    centre_y = rowv + (S(y0) + S(0.5));
+  }
+  // Offset of block b's top-left pixel in an [H, W] image.
+  int64_t offset(int b, int W) const {
+    return static_cast<int64_t>(y0 + BLOCK * (b / BLOCK)) * W + x0 + BLOCK * (b % BLOCK);
+  }
+  // Lane l set iff bit l is.
+  VM<S> mask_of_bits(uint32_t bits) const {
+    using I = Elem<VM<S>>;
+    return gt(lane_bit & static_cast<I>(bits), I(0));
+  }
+};
+
+// Bit b set iff block b of the tile (rows below th and columns right of tw left out) holds a pixel centre on a row
+// within ey of the centre of the Gaussian g (a GEOM record) and on its ellipse's chord of that row (conservative,
+// as row_hits_ellipse): the rows are tested 16 at once (one per lane), once per column of blocks.
+template <typename S>
+inline uint32_t blocks_hit(const S* g, const TileFrame<S>& tf) {
   const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey = g[6], ey2 = g[7];
-  const S cy = my - S(y0);
-  const VF<S> dy = centre_y - my;
-  return ge(rowv, cy - ey - S(0.5)) & le(rowv, cy + ey - S(0.5)) &
-         row_hits_ellipse(mx - (B / A) * dy, (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A)), first, last);
+  const S cy = my - S(tf.y0);
+  const VF<S> dy = tf.centre_y - my;
+  const VM<S> rows = ge(tf.rowv, cy - ey - S(0.5)) & le(tf.rowv, cy + ey - S(0.5)) & lt(tf.rowv, S(tf.th));
+  const VF<S> centre = mx - (B / A) * dy, half2 = (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A));
+  uint32_t bits = 0;
+  for (int q = 0; q < BLOCK && BLOCK * q < tf.tw; ++q) {
+    const S first = S(tf.x0 + BLOCK * q) + S(0.5), last = S(tf.x0 + std::min(BLOCK * q + BLOCK, tf.tw) - 1) + S(0.5);
+    uint32_t m = lane_bits(rows & row_hits_ellipse(centre, half2, first, last));  // bit r: row r
+    m |= m >> 1, m |= m >> 2;  // bit 4 R: any of rows 4 R .. 4 R + 3
+    bits |= (m & 0x1111u) << q;
+  }
+  return bits;
 }
 
 // Lane sums of 16 vectors at once: out[i] = sum of the lanes of v[i]. Four rounds of pairwise shuffles and
@@ -1094,20 +1139,77 @@ inline int floor_div_clamped(S v, int lo, int hi) {
   return static_cast<int>(f);
 }
 
-// The first n lanes of one tile row from/to memory (n < 16 at the image's right edge); other lanes are kept.
-template <typename S>
-inline void store_row(S* dst, const VF<S>& v, int n) {
-  if (n == TILE)
-    store_vf(dst, v);
-  else
-    std::memcpy(dst, &v, sizeof(S) * n);
+// One 4x4 block (a VF or VM of 4-byte or 8-byte lanes) to/from an image of E with row stride W, from its top-left
+// pixel: its first w columns of its first h rows (fewer at the image's edges); other lanes are kept. Whole rows of
+// 4-byte lanes go through 128-bit pieces of the registers where AVX has them: reading lanes back from a vector
+// just stored to memory stalls on every read.
+template <typename E, typename Vec>
+inline void store_block(E* dst, int64_t W, const Vec& v, int w, int h) {
+#if defined(__AVX512F__)
+  if constexpr (sizeof(Vec) == 64 && !is_split<Vec> && sizeof(E) == 4 && sizeof(v[0]) == 4) {
+    if (w == BLOCK) {
+      const __m512i x = reinterpret_cast<__m512i>(v);
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(dst), _mm512_castsi512_si128(x));
+      if (h > 1) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + W), _mm512_extracti32x4_epi32(x, 1));
+      if (h > 2) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 2 * W), _mm512_extracti32x4_epi32(x, 2));
+      if (h > 3) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 3 * W), _mm512_extracti32x4_epi32(x, 3));
+      return;
+    }
+  }
+#elif defined(__AVX2__)
+  if constexpr (is_split<Vec> && SplitInfo<Vec>::K == 2 && sizeof(reg(v, 0)) == 32 && sizeof(E) == 4 &&
+                sizeof(v[0]) == 4) {
+    if (w == BLOCK) {
+      for (int k = 0; k < 2; ++k) {
+        const __m256i x = reinterpret_cast<__m256i>(reg(v, k));
+        if (h > 2 * k) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 2 * k * W), _mm256_castsi256_si128(x));
+        if (h > 2 * k + 1)
+          _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + (2 * k + 1) * W), _mm256_extracti128_si256(x, 1));
+      }
+      return;
+    }
+  }
+#endif
+  for (int r = 0; r < h; ++r)
+    for (int c = 0; c < w; ++c) dst[r * W + c] = static_cast<E>(v[BLOCK * r + c]);
 }
+// A whole tile row (16 values) to memory. A float row that is one cache line goes around the caches where AVX has
+// streaming stores: the forward's F + 3 output planes (6.4 MB at 320x240, C = 12) are written once and not read in
+// this call, and storing them through the caches made each line a read from L3 or memory first (the forward
+// measured 11% faster with streaming stores on a Xeon with AVX-512). Call stream_fence() after the last one.
 template <typename S>
-inline void load_row(VF<S>& v, const S* src, int n) {
-  if (n == TILE)
-    v = load_vf(src);
-  else
-    std::memcpy(&v, src, sizeof(S) * n);
+inline void stream_row(S* dst, const S* src) {
+#if defined(__AVX__)
+  if constexpr (std::is_same_v<S, float>) {
+    if ((reinterpret_cast<uintptr_t>(dst) & 63) == 0) {
+#if defined(__AVX512F__)
+      _mm512_stream_ps(dst, _mm512_loadu_ps(src));
+#else
+      _mm256_stream_ps(dst, _mm256_loadu_ps(src));
+      _mm256_stream_ps(dst + 8, _mm256_loadu_ps(src + 8));
+#endif
+      return;
+    }
+  }
+#endif
+  store_vf(dst, load_vf(src));
+}
+// Orders this thread's streaming stores before its later stores (and so before the thread pool's hand-back).
+inline void stream_fence() {
+#if defined(__AVX__)
+  _mm_sfence();
+#endif
+}
+
+template <typename S>
+inline void load_block(VF<S>& v, const S* src, int64_t W, int w, int h) {
+  S* lanes = reinterpret_cast<S*>(&v);  // (a memcpy of a constant size is inlined, one of a variable size is a call)
+  for (int r = 0; r < h; ++r) {
+    if (w == BLOCK)
+      std::memcpy(lanes + BLOCK * r, src + r * W, sizeof(S) * BLOCK);
+    else
+      for (int c = 0; c < w; ++c) lanes[BLOCK * r + c] = src[r * W + c];
+  }
 }
 
 // An upstream gradient image [channels, H, W] or [H, W] with whatever strides autograd gives it (the planar
@@ -1123,11 +1225,13 @@ struct GradImage {
     sx = t.stride(d - 1), sy = t.stride(d - 2), sc = d == 3 ? t.stride(0) : 0;
   }
   explicit operator bool() const { return p != nullptr; }
-  // The first n lanes of channel ch on row y from column x0; other lanes are kept.
-  void load(VF<S>& v, int ch, int y, int x0, int n) const {
-    const S* q = p + ch * sc + y * sy + x0 * sx;
-    if (sx == 1) return load_row(v, q, n);
-    for (int l = 0; l < n; ++l) v[l] = q[l * sx];
+  // Channel ch of the 4x4 block with top-left pixel (x, y), its first w columns of its first h rows; other lanes
+  // are kept.
+  void load(VF<S>& v, int ch, int x, int y, int w, int h) const {
+    const S* q = p + ch * sc + y * sy + x * sx;
+    if (sx == 1) return load_block(v, q, sy, w, h);
+    for (int r = 0; r < h; ++r)
+      for (int c = 0; c < w; ++c) v[BLOCK * r + c] = q[r * sy + c * sx];
   }
 };
 
@@ -1140,31 +1244,26 @@ inline void grow(Vec& v, size_t n) {
 // A Gaussian as one tile's compositing reads it, in a contiguous per-tile array.
 template <typename S>
 struct TileGaussian {
-  S mx, op;
+  S mx, my, op;
   Quadratic<S> q;
   int32_t id;
 };
 
-// Per-row lists of one tile: for each of its 16 rows, the positions (in the tile's depth-ordered list) of the
-// Gaussians whose alpha >= 1/255 ellipse meets that row's pixel centres, in depth order; and the Gaussians'
+// Per-block lists of one tile: for each of its 16 blocks, the positions (in the tile's depth-ordered list) of the
+// Gaussians whose alpha >= 1/255 ellipse meets a pixel centre of the block, in depth order; and the Gaussians'
 // records in list order.
 template <typename S>
-class RowLists {
+class BlockLists {
  public:
   // Also prefetches each Gaussian's feature record (F values), which the tile reads after the lists are built:
   // the records are scattered over memory, and waiting for them was a fifth of the forward's time.
-  void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, int x0, int y0, int tw, int th) {
-    using V = VF<S>;
+  void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, const TileFrame<S>& tf) {
     using Mk = VM<S>;
     cap_ = std::max(count, 1);
     grow(pos_, static_cast<size_t>(TILE) * cap_);
     grow(gauss_, static_cast<size_t>(cap_));
-    grow(row_bc_, static_cast<size_t>(cap_) * 2 * TILE);
-    const S first = S(x0) + S(0.5), lastx = S(x0 + tw - 1) + S(0.5);
-    V rowv, centre_y;  // lane r: row r, and its pixel centre
-    for (int r = 0; r < TILE; ++r) rowv[r] = S(r), centre_y[r] = S(y0 + r) + S(0.5);
     const int64_t feat_bytes = static_cast<int64_t>(F) * sizeof(S);
-    Mk size = Mk{} + 0;
+    Mk size = Mk{} + 0;  // lane b: block b's list length
     for (int k = 0; k < count; ++k) {
       if (k + 8 < count) {
         __builtin_prefetch(geom + GEOM * static_cast<int64_t>(ids[k + 8]));
@@ -1173,36 +1272,27 @@ class RowLists {
         __builtin_prefetch(f + feat_bytes - 1);
       }
       const S* g = geom + GEOM * static_cast<int64_t>(ids[k]);
-      const Quadratic<S> quad = Quadratic<S>::of_conic(g[2], g[3], g[4]);
-      gauss_[k] = {g[0], g[5], quad, ids[k]};
-      // All 16 rows at once (one per lane): their coefficients of the exponent, and which rows it meets.
-      const V dy = centre_y - g[1];
-      const V b = quad.row_b(dy), c = quad.row_c(dy);
-      std::memcpy(row_bc_.data() + static_cast<size_t>(k) * 2 * TILE, &b, sizeof(V));
-      std::memcpy(row_bc_.data() + (static_cast<size_t>(k) * 2 + 1) * TILE, &c, sizeof(V));
-      const Mk hit = rows_hit(g, rowv, centre_y, y0, first, lastx) & lt(rowv, S(th));
-      // Written to every row, kept only where it hits: no branch to mispredict.
-      for (int r = 0; r < TILE; ++r) pos_[static_cast<size_t>(r) * cap_ + size[r]] = k;
+      gauss_[k] = {g[0], g[1], g[5], Quadratic<S>::of_conic(g[2], g[3], g[4]), ids[k]};
+      const Mk hit = tf.mask_of_bits(blocks_hit(g, tf));
+      // Written to every block, kept only where it hits: no branch to mispredict.
+      for (int b = 0; b < TILE; ++b) pos_[static_cast<size_t>(b) * cap_ + size[b]] = k;
       size -= hit;  // a hit is -1
     }
-    for (int r = 0; r < TILE; ++r) size_[r] = static_cast<int>(size[r]);
+    for (int b = 0; b < TILE; ++b) size_[b] = static_cast<int>(size[b]);
   }
-  const int32_t* row(int r) const { return pos_.data() + static_cast<size_t>(r) * cap_; }
-  int size(int r) const { return size_[r]; }
+  const int32_t* block(int b) const { return pos_.data() + static_cast<size_t>(b) * cap_; }
+  int size(int b) const { return size_[b]; }
   const TileGaussian<S>& gaussian(int k) const { return gauss_[k]; }
-  S row_b(int k, int r) const { return row_bc_[static_cast<size_t>(k) * 2 * TILE + r]; }
-  S row_c(int k, int r) const { return row_bc_[(static_cast<size_t>(k) * 2 + 1) * TILE + r]; }
 
  private:
   std::vector<int32_t> pos_;  // [TILE][cap_]
   std::vector<TileGaussian<S>> gauss_;  // [cap_]
-  std::vector<S> row_bc_;  // [cap_][2][TILE] Quadratic's b and c of each Gaussian on each row
   int size_[TILE] = {};
   int cap_ = 0;
 };
 
 // out[c0 + c] = sum_j w[j] * x(j)[c0 + c] for NC channels, the sums held in registers. x(j)[c] is a scalar
-// (broadcast: a Gaussian's feature) or a VF (a row of an image).
+// (broadcast: a Gaussian's feature) or a VF (a block of an image).
 template <typename S, int NC, typename X>
 inline void weighted_sum_chunk(const VF<S>* w, int n, const X& x, int c0, VF<S>* out) {
   VF<S> acc[NC];
@@ -1244,9 +1334,9 @@ inline void weighted_sums(const VF<S>* w, int n, int F, const X& x, VF<S>* out) 
   }
 }
 
-// Channel c of one tile row of a planar [F][TILE] block of rows.
+// Channel c of one block of a planar [F][TILE] array of a tile's blocks.
 template <typename S>
-struct PlanarRow {
+struct PlanarBlock {
   const VF<S>* p;
   const VF<S>& operator[](int c) const { return p[c * TILE]; }
 };
@@ -1394,7 +1484,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   });
   timer.lap("bin");
 
-  // Images are planar ([channels, H, W]): a tile row of one channel is one vector store.
+  // Images are planar ([channels, H, W]).
   const int64_t HW = static_cast<int64_t>(H) * W;
   auto color_t = torch::empty({3, H, W}, fopt);
   auto chan_t = torch::empty({C, H, W}, fopt);
@@ -1409,38 +1499,52 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   S* tfinal = tfinal_t.data_ptr<S>();
   int32_t* lastp = last_t.data_ptr<int32_t>();
   const S bg[3] = {P.background[0], P.background[1], P.background[2]};
+  // The output planes in the order a tile buffers them: the F blended features (colour over the background), then
+  // the final transmittance and alpha.
+  std::vector<S*> planes;
+  for (int ch = 0; ch < 3; ++ch) planes.push_back(color + ch * HW);
+  for (int ch = 0; ch < C; ++ch) planes.push_back(chan + ch * HW);
+  planes.push_back(depth);
+  for (int r3 = 0; r3 < 3; ++r3) planes.push_back(normal + r3 * HW);
+  planes.push_back(plane);
+  planes.push_back(tfinal);
+  planes.push_back(alpha);
 
   std::atomic<int> next_tile{0};
   pool().run(nthreads, [&](int) {
     using V = VF<S>;
     using Mk = VM<S>;
-    RowLists<S> rows;
-    std::vector<V> wbuf;  // [entries of one row] blending weight of each contributing Gaussian, per pixel
-    std::vector<int32_t> wid;  // [entries of one row] its id
-    std::vector<V> acc(F);  // [F] blended features of one row
-    V px;
+    // A tile's outputs, [F + 2][TILE][TILE] and [TILE][TILE], written block by block, then copied out a tile row
+    // at a time (one cache line each): storing each block's rows of 4 pixels straight into the images was ~0.3 ms
+    // (5%) slower.
+    std::vector<S> out_tile(static_cast<size_t>(F + 2) * TILE_PX);
+    std::vector<int32_t> last_tile(TILE_PX);
+    TileFrame<S> tf;
+    BlockLists<S> blocks;
+    std::vector<V> wbuf;  // [entries of one block] blending weight of each contributing Gaussian, per pixel
+    std::vector<int32_t> wid;  // [entries of one block] its id
+    std::vector<V> acc(F);  // [F] blended features of one block
     for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
-      const int x0 = tx * TILE, y0 = ty * TILE;
-      const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
-      for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
-      Mk in_tile;
-      for (int l = 0; l < TILE; ++l) in_tile[l] = l < tw ? -1 : 0;
+      tf.set(tx * TILE, ty * TILE, std::min(TILE, W - tx * TILE), std::min(TILE, H - ty * TILE));
       const int begin = offsets[tIdx], count = offsets[tIdx + 1] - begin;
-      rows.build(geom, feats, F, tile_ids + begin, count, x0, y0, tw, th);
+      blocks.build(geom, feats, F, tile_ids + begin, count, tf);
       grow(wbuf, count);
       grow(wid, count);
-      for (int r = 0; r < th; ++r) {
+      for (int bk = 0; bk < TILE; ++bk) {
+        const int bw = tf.bw[bk], bh = tf.bh[bk];
+        if (bw == 0 || bh == 0) continue;
+        const V px = tf.px[bk], py = tf.py[bk];
         V T_loop = V{} + S(1);
         Mk last_loop = Mk{} + 0;
         int n = 0;
-        const int32_t* list = rows.row(r);
-        const int m = rows.size(r);
+        const int32_t* list = blocks.block(bk);
+        const int m = blocks.size(bk);
         // P is the product of (1 - alpha) over the Gaussians so far, T the transmittance: a pixel composites
         // Gaussian j iff P after it is still >= T_MIN. P never grows (each factor is <= 1), so a pixel that stops
         // stays stopped, and the only chain from one Gaussian to the next is one multiply. Below T_MIN its value
-        // no longer matters; the floor keeps it out of the denormals. Lanes right of the image start stopped.
-        V P = sel(in_tile, V{} + S(1), V{});
+        // no longer matters; the floor keeps it out of the denormals. Lanes outside the image start stopped.
+        V P = sel(tf.inside[bk], V{} + S(1), V{});
         // In groups of 8 Gaussians: their alphas first (independent, no branches, so their exp2 chains overlap),
         // then the compositing.
         constexpr int GROUP = 8;
@@ -1449,9 +1553,8 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
           V alpha[GROUP];
           Mk counts[GROUP];
           for (int j = 0; j < jn; ++j) {
-            const int k = list[j0 + j];
-            const TileGaussian<S>& e = rows.gaussian(k);
-            const V t = e.q.eval(px - e.mx, rows.row_b(k, r), rows.row_c(k, r));
+            const TileGaussian<S>& e = blocks.gaussian(list[j0 + j]);
+            const V t = e.q.eval(px - e.mx, py - e.my);
             alpha[j] = vmin(e.op * vexp2(vmax(t, S(EXP2_FLOOR))), S(ALPHA_MAX));
             counts[j] = le(t, S(0)) & ge(alpha[j], S(ALPHA_MIN));
           }
@@ -1461,7 +1564,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
             const V Pn = sel(counts[j], P * (S(1) - a), P);
             const Mk ok = counts[j] & ge(Pn, S(T_MIN));
             wbuf[n] = sel(ok, a * P, V{});
-            wid[n] = rows.gaussian(k).id;
+            wid[n] = blocks.gaussian(k).id;
             n += any_lane(ok);
             T_loop = sel(ok, Pn, T_loop);
             last_loop = sel(ok, Mk{} + (k + 1), last_loop);
@@ -1470,20 +1573,28 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
         }
         const auto features_of = [&](int j) { return feats + static_cast<int64_t>(F) * wid[j]; };
         weighted_sums<S>(wbuf.data(), n, F, features_of, acc.data());
-        const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
-        // Copies, so that the loop's T and last stay in registers (their lanes are read one by one here).
+        // The block's place in the tile buffers.
+        const int o = BLOCK * (bk / BLOCK) * TILE + BLOCK * (bk % BLOCK);
         const V T = T_loop;
-        const Mk last = last_loop;
-        for (int l = 0; l < tw; ++l) lastp[o + l] = static_cast<int32_t>(last[l]);
-        store_row(tfinal + o, T, tw);
-        store_row(alpha + o, S(1) - T, tw);
-        for (int ch = 0; ch < 3; ++ch) store_row(color + ch * HW + o, acc[ch] + T * bg[ch], tw);
-        for (int ch = 0; ch < C; ++ch) store_row(chan + ch * HW + o, acc[3 + ch], tw);
-        store_row(depth + o, acc[3 + C], tw);
-        for (int r3 = 0; r3 < 3; ++r3) store_row(normal + r3 * HW + o, acc[4 + C + r3], tw);
-        store_row(plane + o, acc[7 + C], tw);
+        store_block(last_tile.data() + o, TILE, last_loop, BLOCK, BLOCK);
+        for (int ch = 0; ch < 3; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch] + T * bg[ch], BLOCK, BLOCK);
+        for (int ch = 3; ch < F; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch], BLOCK, BLOCK);
+        store_block(out_tile.data() + F * TILE_PX + o, TILE, T, BLOCK, BLOCK);
+        store_block(out_tile.data() + (F + 1) * TILE_PX + o, TILE, S(1) - T, BLOCK, BLOCK);
+      }
+      const int64_t o = static_cast<int64_t>(tf.y0) * W + tf.x0;
+      for (int r = 0; r < tf.th; ++r) {
+        std::memcpy(lastp + o + r * W, last_tile.data() + r * TILE, sizeof(int32_t) * tf.tw);
+        for (int q = 0; q < F + 2; ++q) {
+          const S* src = out_tile.data() + q * TILE_PX + r * TILE;
+          if (tf.tw == TILE)
+            stream_row(planes[q] + o + r * W, src);
+          else
+            std::memcpy(planes[q] + o + r * W, src, sizeof(S) * tf.tw);
+        }
       }
     }
+    stream_fence();
   });
   timer.lap("raster");
   timer.report("forward");
@@ -1606,19 +1717,18 @@ inline void project_one_backward(const Params<typename Num<T>::S>& P, const Came
   for (int r = 0; r < 3; ++r) out.dmean[r] = R[r] * dmc[0] + R[3 + r] * dmc[1] + R[6 + r] * dmc[2] + dm[r];
 }
 
-// One tile's backward state: per row, the transmittance (walked back to front), the colour-and-more accumulated
+// One tile's backward state: per block, the transmittance (walked back to front), the colour-and-more accumulated
 // behind the current Gaussian (Racc), the forward's last contributor per pixel, and the upstream gradients.
 template <typename S>
 struct TileState {
-  VF<S> T[TILE], Racc[TILE], px;
+  TileFrame<S> frame;
+  VF<S> T[TILE], Racc[TILE];
   VM<S> last[TILE];
-  VM<S> row_last;  // lane r: max of last over row r
-  VF<S> rowv, centre_y;  // lane r: r, and the pixel centre y of row r
-  const VF<S>* gpix;  // [F][TILE] upstream gradient of each feature, per row
-  int y0, tw;
+  VM<S> block_last;  // lane b: max of last over block b
+  const VF<S>* gpix;  // [F][TILE] upstream gradient of each feature, per block
 };
 
-// The backward of one Gaussian (position kk in the tile's list) over the tile's rows: updates T and Racc, and
+// The backward of one Gaussian (position kk in the tile's list) over the tile's blocks: updates T and Racc, and
 // fills acc with its per-lane gradient sums (GRAD_GEOM screen-space terms, then the F features). Returns false
 // if it contributed to no pixel (acc is then untouched). NF > 0 fixes F at compile time (unrolled loops).
 template <typename S, int NF>
@@ -1626,79 +1736,75 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   using V = VF<S>;
   using Mk = VM<S>;
   const int F = NF > 0 ? NF : F_any;
+  const TileFrame<S>& tf = ts.frame;
   const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], op = g[5];
   const Quadratic<S> quad = Quadratic<S>::of_conic(A, B, Cc);
-  const V dx = ts.px - mx;
   const Mk kv = Mk{} + kk;
-  // Per-lane sums over the rows of dp, dy dp and dy^2 dp (dp = d/d(power)), and of e dalpha: the screen-space
-  // gradients follow from them once per Gaussian. A lane's dx is the same on every row, so the sums of dx dp,
-  // dx^2 dp and dx dy dp are dx and dx^2 times these, formed once: four accumulators live through the rows, not
-  // six (on AVX2 each takes two of the 16 vector registers).
+  // Per-lane sums over the blocks of dx dp, dy dp, dx^2 dp, dx dy dp, dy^2 dp (dp = d/d(power)) and of e dalpha:
+  // the screen-space gradients follow from them once per Gaussian.
   const V zero = V{} + S(0);
-  V sum_dp = zero, sum_ydp = zero, sum_yydp = zero, sum_op = zero;
-  // The rows it contributes to and its blending weight on each: the feature gradients are summed from them
-  // after the rows (F accumulators live through the rows would not fit in registers).
-  int used_rows[TILE];
-  V row_weight[TILE];
+  V sum_x = zero, sum_y = zero, sum_xx = zero, sum_xy = zero, sum_yy = zero, sum_op = zero;
+  // The blocks it contributes to and its blending weight on each: the feature gradients are summed from them
+  // after the blocks (F accumulators live through the blocks would not fit in registers).
+  int used_blocks[TILE];
+  V block_weight[TILE];
   int nused = 0;
-  // The rows it meets that have a pixel it may have contributed to, found for all 16 rows at once; their
-  // exponentials first, in a loop without branches, so that the rows' exp2 chains overlap instead of each
-  // waiting behind the previous row's branch.
-  int hit_rows[TILE];
+  // The blocks it meets that have a pixel it may have contributed to; their exponentials first, in a loop without
+  // branches, so that the blocks' exp2 chains overlap instead of each waiting behind the previous block's branch.
+  int hit_blocks[TILE];
   V hit_t[TILE], hit_e[TILE];
   int nhit = 0;
-  for (uint32_t rows = lane_bits(rows_hit(g, ts.rowv, ts.centre_y, ts.y0, ts.px[0], ts.px[ts.tw - 1]) &
-                                 lt(Mk{} + kk, ts.row_last));
-       rows != 0; rows &= rows - 1) {
-    const int r = __builtin_ctz(rows);
-    const S dy = S(ts.y0 + r) + S(0.5) - my;
-    const V t = quad.eval(dx, quad.row_b(dy), quad.row_c(dy));
-    hit_rows[nhit] = r;
+  for (uint32_t bits = blocks_hit(g, tf) & lane_bits(lt(kv, ts.block_last)); bits != 0; bits &= bits - 1) {
+    const int b = __builtin_ctz(bits);
+    const V t = quad.eval(tf.px[b] - mx, tf.py[b] - my);
+    hit_blocks[nhit] = b;
     hit_t[nhit] = t;
     hit_e[nhit++] = vexp2(vmax(t, S(EXP2_FLOOR)));
   }
   for (int h = 0; h < nhit; ++h) {
-    const int r = hit_rows[h];
-    const S dy = S(ts.y0 + r) + S(0.5) - my;
-    const S dy2 = dy * dy;
+    const int b = hit_blocks[h];
     const V t = hit_t[h], e = hit_e[h];
     const V ae = op * e;
     const V a = vmin(ae, S(ALPHA_MAX));
-    const Mk ok = le(t, S(0)) & ge(a, S(ALPHA_MIN)) & lt(kv, ts.last[r]);
+    const Mk ok = le(t, S(0)) & ge(a, S(ALPHA_MIN)) & lt(kv, ts.last[b]);
     if (!any_lane(ok)) continue;
     const V inv_om = vrecip(S(1) - a);
-    const V Tb = sel(ok, ts.T[r] * inv_om, ts.T[r]);  // transmittance in front of this Gaussian
+    const V Tb = sel(ok, ts.T[b] * inv_om, ts.T[b]);  // transmittance in front of this Gaussian
     const V aa = sel(ok, a, zero);
     const V wgt = aa * Tb;
-    used_rows[nused] = r;
-    row_weight[nused++] = wgt;
+    used_blocks[nused] = b;
+    block_weight[nused++] = wgt;
     // g . f for this Gaussian, in four partial sums: one chain of F dependent FMAs would take F x 4 cycles.
-    const V* gpr = ts.gpix + r;
+    const V* gpb = ts.gpix + b;
     V gf4[4] = {zero, zero, zero, zero};
 #pragma GCC unroll 32
-    for (int ch = 0; ch < F; ++ch) gf4[ch & 3] += gpr[ch * TILE] * f[ch];
+    for (int ch = 0; ch < F; ++ch) gf4[ch & 3] += gpb[ch * TILE] * f[ch];
     const V gf = (gf4[0] + gf4[1]) + (gf4[2] + gf4[3]);
-    const V dal = sel(ok, Tb * gf - ts.Racc[r] * inv_om, zero);
-    ts.Racc[r] += wgt * gf;
-    ts.T[r] = Tb;
+    const V dal = sel(ok, Tb * gf - ts.Racc[b] * inv_om, zero);
+    ts.Racc[b] += wgt * gf;
+    ts.T[b] = Tb;
     const Mk unclamped = le(ae, S(ALPHA_MAX));
     const V dp = sel(unclamped, aa * dal, zero);  // d/d(power)
-    sum_dp += dp;
-    sum_ydp += dy * dp;
-    sum_yydp += dy2 * dp;
+    const V dx = tf.px[b] - mx, dy = tf.py[b] - my;
+    const V xdp = dx * dp, ydp = dy * dp;
+    sum_x += xdp;
+    sum_y += ydp;
+    sum_xx += dx * xdp;
+    sum_xy += dy * xdp;
+    sum_yy += dy * ydp;
     sum_op += sel(unclamped, e * dal, zero);
   }
   if (nused == 0) return false;
   // power = -(A dx^2 + C dy^2) / 2 - B dx dy, dx = px - mx, dy = py - my
-  const V sum_x = dx * sum_dp;
-  acc[0] = A * sum_x + B * sum_ydp;
-  acc[1] = Cc * sum_ydp + B * sum_x;
-  acc[2] = S(-0.5) * (dx * sum_x);
-  acc[3] = -(dx * sum_ydp);
-  acc[4] = S(-0.5) * sum_yydp;
+  acc[0] = A * sum_x + B * sum_y;
+  acc[1] = Cc * sum_y + B * sum_x;
+  acc[2] = S(-0.5) * sum_xx;
+  acc[3] = -sum_xy;
+  acc[4] = S(-0.5) * sum_yy;
   acc[5] = sum_op;
   // d/d(feature) = sum over its pixels of weight x upstream gradient.
-  weighted_sums<S>(row_weight, nused, F, [&](int i) { return PlanarRow<S>{ts.gpix + used_rows[i]}; }, acc + GRAD_GEOM);
+  weighted_sums<S>(block_weight, nused, F, [&](int i) { return PlanarBlock<S>{ts.gpix + used_blocks[i]}; },
+                   acc + GRAD_GEOM);
   return true;
 }
 
@@ -1754,55 +1860,52 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     S* gbuf = gbuf_all + static_cast<size_t>(t) * N * G;
     uint8_t* seen = seen_all + static_cast<size_t>(t) * N;
     std::memset(seen, 0, static_cast<size_t>(N));
-    std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][row] upstream gradient of each feature
+    std::vector<V> gpix(static_cast<size_t>(F) * TILE);  // [F][block] upstream gradient of each feature
     // Per-lane sums for one Gaussian: screen-space record (GRAD_GEOM), then features; the padding stays zero.
     std::vector<V> dacc(G, V{} + S(0));
     TileState<S> tile;
     tile.gpix = gpix.data();
-    V *T = tile.T, *Racc = tile.Racc, &px = tile.px;
+    TileFrame<S>& tf = tile.frame;
+    V *T = tile.T, *Racc = tile.Racc;
     Mk* last = tile.last;
-    for (int r = 0; r < TILE; ++r) tile.rowv[r] = S(r);
     for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
-      const int x0 = tx * TILE, y0 = ty * TILE;
-      const int tw = std::min(TILE, W - x0), th = std::min(TILE, H - y0);
-      tile.y0 = y0, tile.tw = tw;
-      for (int r = 0; r < TILE; ++r) tile.centre_y[r] = S(y0 + r) + S(0.5);
-      int row_last[TILE];
-      for (int l = 0; l < TILE; ++l) px[l] = S(x0 + l) + S(0.5);
-      for (int r = 0; r < TILE; ++r) {
-        // Lanes outside the image stay inert: T = 1, last = 0 (no Gaussian counts), zero upstream gradient.
-        row_last[r] = 0;
-        T[r] = V{} + S(1);
-        last[r] = Mk{} + 0;
-        Racc[r] = V{} + S(0);
-        V* gp = gpix.data() + r;
-        for (int ch = 0; ch < F; ++ch) gp[ch * TILE] = V{} + S(0);
-        if (r >= th) continue;
-        const int64_t o = static_cast<int64_t>(y0 + r) * W + x0;
-        for (int l = 0; l < tw; ++l) {
-          last[r][l] = lastp[o + l];
-          row_last[r] = std::max(row_last[r], lastp[o + l]);
-        }
-        load_row(T[r], tfinal + o, tw);
-        const int y = y0 + r;
-        if (g_color)
-          for (int ch = 0; ch < 3; ++ch) g_color.load(gp[ch * TILE], ch, y, x0, tw);
-        if (g_chan)
-          for (int ch = 0; ch < C; ++ch) g_chan.load(gp[(3 + ch) * TILE], ch, y, x0, tw);
-        if (g_depth) g_depth.load(gp[(3 + C) * TILE], 0, y, x0, tw);
-        if (g_normal)
-          for (int r3 = 0; r3 < 3; ++r3) g_normal.load(gp[(4 + C + r3) * TILE], r3, y, x0, tw);
-        if (g_plane) g_plane.load(gp[(7 + C) * TILE], 0, y, x0, tw);
-        V gbg = V{} + S(0);  // d/d(final T): background colour and alpha = 1 - T
-        if (g_alpha) g_alpha.load(gbg, 0, y, x0, tw), gbg = -gbg;
-        for (int ch = 0; ch < 3; ++ch) gbg += gp[ch * TILE] * bg[ch];
-        Racc[r] = T[r] * gbg;
-      }
+      tf.set(tx * TILE, ty * TILE, std::min(TILE, W - tx * TILE), std::min(TILE, H - ty * TILE));
       int max_last = 0;
-      for (int r = 0; r < TILE; ++r) {
-        tile.row_last[r] = row_last[r];
-        max_last = std::max(max_last, row_last[r]);
+      for (int bk = 0; bk < TILE; ++bk) {
+        // Lanes outside the image stay inert: T = 1, last = 0 (no Gaussian counts), zero upstream gradient.
+        T[bk] = V{} + S(1);
+        last[bk] = Mk{} + 0;
+        Racc[bk] = V{} + S(0);
+        V* gp = gpix.data() + bk;
+        for (int ch = 0; ch < F; ++ch) gp[ch * TILE] = V{} + S(0);
+        const int bw = tf.bw[bk], bh = tf.bh[bk];
+        int block_last = 0;
+        if (bw > 0 && bh > 0) {
+          const int64_t o = tf.offset(bk, W);
+          for (int r = 0; r < bh; ++r)
+            for (int c = 0; c < bw; ++c) {
+              const int32_t lp = lastp[o + r * W + c];
+              last[bk][BLOCK * r + c] = lp;
+              block_last = std::max(block_last, lp);
+            }
+          load_block(T[bk], tfinal + o, W, bw, bh);
+          const int x = tf.x0 + BLOCK * (bk % BLOCK), y = tf.y0 + BLOCK * (bk / BLOCK);
+          if (g_color)
+            for (int ch = 0; ch < 3; ++ch) g_color.load(gp[ch * TILE], ch, x, y, bw, bh);
+          if (g_chan)
+            for (int ch = 0; ch < C; ++ch) g_chan.load(gp[(3 + ch) * TILE], ch, x, y, bw, bh);
+          if (g_depth) g_depth.load(gp[(3 + C) * TILE], 0, x, y, bw, bh);
+          if (g_normal)
+            for (int r3 = 0; r3 < 3; ++r3) g_normal.load(gp[(4 + C + r3) * TILE], r3, x, y, bw, bh);
+          if (g_plane) g_plane.load(gp[(7 + C) * TILE], 0, x, y, bw, bh);
+          V gbg = V{} + S(0);  // d/d(final T): background colour and alpha = 1 - T
+          if (g_alpha) g_alpha.load(gbg, 0, x, y, bw, bh), gbg = -gbg;
+          for (int ch = 0; ch < 3; ++ch) gbg += gp[ch * TILE] * bg[ch];
+          Racc[bk] = T[bk] * gbg;
+        }
+        tile.block_last[bk] = block_last;
+        max_last = std::max(max_last, block_last);
       }
       const int begin = offsets[tIdx];
       for (int kk = max_last - 1; kk >= 0; --kk) {
