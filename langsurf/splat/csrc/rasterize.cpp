@@ -11,7 +11,7 @@
 //                   Gaussians copied into a contiguous array, and per-block lists of those whose alpha >= 1/255
 //                   ellipse meets a pixel of the block (blocks_hit); a block is one VF (one AVX-512 register, two
 //                   AVX2 ones, four SSE2 or NEON ones), composited branch-free, then its features blended in
-//                   registers; the tile's outputs are buffered and streamed out a tile row at a time; images are
+//                   registers; the tile's outputs are buffered and copied out a tile row at a time; images are
 //                   planar [channels, H, W]
 //   backward: the same tiles back to front (per Gaussian, the blocks it meets found at once, its gradient sums in
 //   registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
@@ -1173,34 +1173,6 @@ inline void store_block(E* dst, int64_t W, const Vec& v, int w, int h) {
   for (int r = 0; r < h; ++r)
     for (int c = 0; c < w; ++c) dst[r * W + c] = static_cast<E>(v[BLOCK * r + c]);
 }
-// A whole tile row (16 values) to memory. A float row that is one cache line goes around the caches where AVX has
-// streaming stores: the forward's F + 3 output planes (6.4 MB at 320x240, C = 12) are written once and not read in
-// this call, and storing them through the caches made each line a read from L3 or memory first (the forward
-// measured 11% faster with streaming stores on a Xeon with AVX-512). Call stream_fence() after the last one.
-template <typename S>
-inline void stream_row(S* dst, const S* src) {
-#if defined(__AVX__)
-  if constexpr (std::is_same_v<S, float>) {
-    if ((reinterpret_cast<uintptr_t>(dst) & 63) == 0) {
-#if defined(__AVX512F__)
-      _mm512_stream_ps(dst, _mm512_loadu_ps(src));
-#else
-      _mm256_stream_ps(dst, _mm256_loadu_ps(src));
-      _mm256_stream_ps(dst + 8, _mm256_loadu_ps(src + 8));
-#endif
-      return;
-    }
-  }
-#endif
-  store_vf(dst, load_vf(src));
-}
-// Orders this thread's streaming stores before its later stores (and so before the thread pool's hand-back).
-inline void stream_fence() {
-#if defined(__AVX__)
-  _mm_sfence();
-#endif
-}
-
 template <typename S>
 inline void load_block(VF<S>& v, const S* src, int64_t W, int w, int h) {
   S* lanes = reinterpret_cast<S*>(&v);  // (a memcpy of a constant size is inlined, one of a variable size is a call)
@@ -1516,7 +1488,8 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
     using Mk = VM<S>;
     // A tile's outputs, [F + 2][TILE][TILE] and [TILE][TILE], written block by block, then copied out a tile row
     // at a time (one cache line each): storing each block's rows of 4 pixels straight into the images was ~0.3 ms
-    // (5%) slower.
+    // (5%) slower. (Streaming stores past the caches made the forward 11% faster still, but a training iteration
+    // 9% slower: the loss then reads the images from memory. bench/stage1_ab.py measures that.)
     std::vector<S> out_tile(static_cast<size_t>(F + 2) * TILE_PX);
     std::vector<int32_t> last_tile(TILE_PX);
     TileFrame<S> tf;
@@ -1588,13 +1561,12 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
         for (int q = 0; q < F + 2; ++q) {
           const S* src = out_tile.data() + q * TILE_PX + r * TILE;
           if (tf.tw == TILE)
-            stream_row(planes[q] + o + r * W, src);
+            store_vf(planes[q] + o + r * W, load_vf(src));
           else
             std::memcpy(planes[q] + o + r * W, src, sizeof(S) * tf.tw);
         }
       }
     }
-    stream_fence();
   });
   timer.lap("raster");
   timer.report("forward");
