@@ -374,7 +374,7 @@ inline VM<S> row_hits_ellipse(VF<S> centre, VF<S> half2, S first, S last) {
 // A tile's pixels as 16 blocks of 4x4, one VF each: block b covers columns 4 (b % 4) .. +3 and rows 4 (b / 4) .. +3
 // of the tile, its lane l the pixel (l % 4, l / 4) of the block. On the benchmark scene a Gaussian's footprint
 // meets a third fewer 4x4 blocks than 16x1 rows (229k block hits against 356k row hits at 30k Gaussians,
-// 320x240), and a hit costs about the same vector work either way.
+// 320x240), and a hit costs only a few more vector operations (the exponent's dy is per lane, not per row).
 constexpr int BLOCK = 4;
 template <typename S>
 struct TileFrame {
@@ -1139,40 +1139,37 @@ inline int floor_div_clamped(S v, int lo, int hi) {
   return static_cast<int>(f);
 }
 
-// One 4x4 block (a VF or VM of 4-byte or 8-byte lanes) to/from an image of E with row stride W, from its top-left
-// pixel: its first w columns of its first h rows (fewer at the image's edges); other lanes are kept. Whole rows of
-// 4-byte lanes go through 128-bit pieces of the registers where AVX has them: reading lanes back from a vector
-// just stored to memory stalls on every read.
+// One 4x4 block (a VF or VM of 4-byte or 8-byte lanes) into a [.., W] array of E from its top-left pixel (the
+// forward's tile buffers, whole blocks). 4-byte lanes go through 128-bit pieces of the registers where AVX has
+// them: reading lanes back from a vector just stored to memory stalls on every read.
 template <typename E, typename Vec>
-inline void store_block(E* dst, int64_t W, const Vec& v, int w, int h) {
+inline void store_block(E* dst, int64_t W, const Vec& v) {
 #if defined(__AVX512F__)
   if constexpr (sizeof(Vec) == 64 && !is_split<Vec> && sizeof(E) == 4 && sizeof(v[0]) == 4) {
-    if (w == BLOCK) {
-      const __m512i x = reinterpret_cast<__m512i>(v);
-      _mm_storeu_si128(reinterpret_cast<__m128i*>(dst), _mm512_castsi512_si128(x));
-      if (h > 1) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + W), _mm512_extracti32x4_epi32(x, 1));
-      if (h > 2) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 2 * W), _mm512_extracti32x4_epi32(x, 2));
-      if (h > 3) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 3 * W), _mm512_extracti32x4_epi32(x, 3));
-      return;
-    }
+    const __m512i x = reinterpret_cast<__m512i>(v);
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(dst), _mm512_castsi512_si128(x));
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + W), _mm512_extracti32x4_epi32(x, 1));
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 2 * W), _mm512_extracti32x4_epi32(x, 2));
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 3 * W), _mm512_extracti32x4_epi32(x, 3));
+    return;
   }
 #elif defined(__AVX2__)
   if constexpr (is_split<Vec> && SplitInfo<Vec>::K == 2 && sizeof(reg(v, 0)) == 32 && sizeof(E) == 4 &&
                 sizeof(v[0]) == 4) {
-    if (w == BLOCK) {
-      for (int k = 0; k < 2; ++k) {
-        const __m256i x = reinterpret_cast<__m256i>(reg(v, k));
-        if (h > 2 * k) _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 2 * k * W), _mm256_castsi256_si128(x));
-        if (h > 2 * k + 1)
-          _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + (2 * k + 1) * W), _mm256_extracti128_si256(x, 1));
-      }
-      return;
+    for (int k = 0; k < 2; ++k) {
+      const __m256i x = reinterpret_cast<__m256i>(reg(v, k));
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + 2 * k * W), _mm256_castsi256_si128(x));
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + (2 * k + 1) * W), _mm256_extracti128_si256(x, 1));
     }
+    return;
   }
 #endif
-  for (int r = 0; r < h; ++r)
-    for (int c = 0; c < w; ++c) dst[r * W + c] = static_cast<E>(v[BLOCK * r + c]);
+  for (int r = 0; r < BLOCK; ++r)
+    for (int c = 0; c < BLOCK; ++c) dst[r * W + c] = static_cast<E>(v[BLOCK * r + c]);
 }
+
+// One 4x4 block from an image with row stride W, from its top-left pixel: its first w columns of its first h rows
+// (fewer at the image's edges); other lanes are kept.
 template <typename S>
 inline void load_block(VF<S>& v, const S* src, int64_t W, int w, int h) {
   S* lanes = reinterpret_cast<S*>(&v);  // (a memcpy of a constant size is inlined, one of a variable size is a call)
@@ -1549,11 +1546,11 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
         // The block's place in the tile buffers.
         const int o = BLOCK * (bk / BLOCK) * TILE + BLOCK * (bk % BLOCK);
         const V T = T_loop;
-        store_block(last_tile.data() + o, TILE, last_loop, BLOCK, BLOCK);
-        for (int ch = 0; ch < 3; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch] + T * bg[ch], BLOCK, BLOCK);
-        for (int ch = 3; ch < F; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch], BLOCK, BLOCK);
-        store_block(out_tile.data() + F * TILE_PX + o, TILE, T, BLOCK, BLOCK);
-        store_block(out_tile.data() + (F + 1) * TILE_PX + o, TILE, S(1) - T, BLOCK, BLOCK);
+        store_block(last_tile.data() + o, TILE, last_loop);
+        for (int ch = 0; ch < 3; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch] + T * bg[ch]);
+        for (int ch = 3; ch < F; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch]);
+        store_block(out_tile.data() + F * TILE_PX + o, TILE, T);
+        store_block(out_tile.data() + (F + 1) * TILE_PX + o, TILE, S(1) - T);
       }
       const int64_t o = static_cast<int64_t>(tf.y0) * W + tf.x0;
       for (int r = 0; r < tf.th; ++r) {
