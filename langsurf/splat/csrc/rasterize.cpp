@@ -679,6 +679,26 @@ void parallel_chunks(int nt, int64_t n, int64_t chunk, Fn&& fn) {
   parallel_items(nt, (n + chunk - 1) / chunk, [&](int, int64_t c) { fn(c * chunk, std::min(n, (c + 1) * chunk)); });
 }
 
+// Hands out the items [0, n), each exactly once: even threads take them from the front, odd ones from the back.
+// With 2 threads each walks its own contiguous half of the tiles: neighbouring tiles share most of their
+// Gaussians, so those records stay in that core's caches, and in the backward most Gaussians' gradient rows are
+// written by one thread only (the sum over the threads' buffers then reads one row). Either thread can still do
+// every item if the other starts late.
+class TwoEndedQueue {
+ public:
+  explicit TwoEndedQueue(int64_t n) : n_(n), back_(n) {}
+  bool next(int t, int64_t& item) {
+    if (claimed_.fetch_add(1, std::memory_order_relaxed) >= n_) return false;
+    // The claims succeed at most n times in all, so the front's items and the back's never meet.
+    item = t % 2 == 0 ? front_.fetch_add(1, std::memory_order_relaxed) : back_.fetch_sub(1, std::memory_order_relaxed) - 1;
+    return true;
+  }
+
+ private:
+  const int64_t n_;
+  std::atomic<int64_t> claimed_{0}, front_{0}, back_;
+};
+
 template <typename S>
 struct Camera {
   S R[9], t[3], fx, fy, cx, cy, near, far, campos[3];
@@ -1479,8 +1499,8 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   planes.push_back(tfinal);
   planes.push_back(alpha);
 
-  std::atomic<int> next_tile{0};
-  pool().run(nthreads, [&](int) {
+  TwoEndedQueue tiles(ntiles);
+  pool().run(nthreads, [&](int t) {
     using V = VF<S>;
     using Mk = VM<S>;
     // A tile's outputs, [F + 2][TILE][TILE] and [TILE][TILE], written block by block, then copied out a tile row
@@ -1494,7 +1514,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
     std::vector<V> wbuf;  // [entries of one block] blending weight of each contributing Gaussian, per pixel
     std::vector<int32_t> wid;  // [entries of one block] its id
     std::vector<V> acc(F);  // [F] blended features of one block
-    for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
+    for (int64_t tIdx; tiles.next(t, tIdx);) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       tf.set(tx * TILE, ty * TILE, std::min(TILE, W - tx * TILE), std::min(TILE, H - ty * TILE));
       const int begin = offsets[tIdx], count = offsets[tIdx + 1] - begin;
@@ -1819,7 +1839,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   uint8_t* seen_all = ws.seen.data();
   timer.lap("setup");
 
-  std::atomic<int> next_tile{0};
+  TwoEndedQueue tiles(ntiles);
   std::vector<uint8_t> used(nthreads, 0);  // which per-thread buffers hold this call's gradients
   pool().run(nthreads, [&](int t) {
     using V = VF<S>;
@@ -1837,7 +1857,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
     TileFrame<S>& tf = tile.frame;
     V *T = tile.T, *Racc = tile.Racc;
     Mk* last = tile.last;
-    for (int tIdx; (tIdx = next_tile.fetch_add(1, std::memory_order_relaxed)) < ntiles;) {
+    for (int64_t tIdx; tiles.next(t, tIdx);) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       tf.set(tx * TILE, ty * TILE, std::min(TILE, W - tx * TILE), std::min(TILE, H - ty * TILE));
       int max_last = 0;
