@@ -463,6 +463,29 @@ inline VF<S> transpose_sum(const VF<S>* v) {
     }
     return out;
   } else {
+#if defined(__AVX512F__)
+    if constexpr (std::is_same_v<S, float>) {
+      // Round k adds lanes l and l ^ (8 >> k) of pairs of vectors, keeping x's sums where that bit of l is 0 and y's
+      // where it is 1: a blend (any of two ports) and a two-source permute (the one shuffle port) per output, half
+      // the shuffles of two permutes. Lane l of the last round holds the sum of v[bit-reversal of l].
+      static const __m512i swap[4] = {
+          _mm512_setr_epi32(8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23),
+          _mm512_setr_epi32(4, 5, 6, 7, 16, 17, 18, 19, 12, 13, 14, 15, 24, 25, 26, 27),
+          _mm512_setr_epi32(2, 3, 16, 17, 6, 7, 20, 21, 10, 11, 24, 25, 14, 15, 28, 29),
+          _mm512_setr_epi32(1, 16, 3, 18, 5, 20, 7, 22, 9, 24, 11, 26, 13, 28, 15, 30)};
+      static const __mmask16 high[4] = {0xFF00, 0xF0F0, 0xCCCC, 0xAAAA};
+      __m512 x[TILE];
+      for (int i = 0; i < TILE; ++i) x[i] = reinterpret_cast<__m512>(v[i]);
+#pragma GCC unroll 4
+      for (int k = 0, n = TILE; k < 4; ++k, n /= 2)
+#pragma GCC unroll 8
+        for (int i = 0; i < n / 2; ++i)
+          x[i] = _mm512_add_ps(_mm512_mask_blend_ps(high[k], x[2 * i], x[2 * i + 1]),
+                               _mm512_permutex2var_ps(x[2 * i], swap[k], x[2 * i + 1]));
+      static const __m512i bit_reversal = _mm512_setr_epi32(0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15);
+      return reinterpret_cast<V>(_mm512_permutexvar_ps(bit_reversal, x[0]));
+    }
+#endif
     using Mk = VM<S>;
     static_assert(TILE == 16, "the shuffle masks assume 16 lanes");
     const Mk lo1 = {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23};
