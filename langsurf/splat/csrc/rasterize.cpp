@@ -1138,8 +1138,8 @@ inline void project_one(const Params<typename Num<T>::S>& P, const Camera<typena
 template <typename S>
 struct Workspace {
   // Sort and bin.
-  std::vector<uint32_t> keys, keys_tmp;
-  std::vector<int32_t> order_tmp, live_ids;
+  std::vector<uint64_t> items, items_tmp;  // sort: camera z's bits << 32 | index
+  std::vector<int32_t> live_ids;
   std::vector<int32_t> rect;  // [N, 4] tile rectangle x0, y0, x1, y1
   std::vector<int32_t> rect_sorted;  // [live, 4] the same, in depth order
   std::vector<int32_t> run_counts;  // [run][tile] binning: pairs of a run of depth-sorted Gaussians per tile
@@ -1154,22 +1154,23 @@ Workspace<S>& workspace() {
   return ws;
 }
 
-void radix_sort(std::vector<uint32_t>& keys, std::vector<int32_t>& vals, std::vector<uint32_t>& kt,
-                std::vector<int32_t>& vt) {
-  const size_t n = keys.size();
-  kt.resize(n);
-  vt.resize(n);
-  for (int shift = 0; shift < 32; shift += 11) {
-    uint32_t count[2049] = {0};
-    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 2047u) + 1];
-    for (int b = 0; b < 2048; ++b) count[b + 1] += count[b];
-    for (size_t i = 0; i < n; ++i) {
-      const uint32_t b = (keys[i] >> shift) & 2047u;
-      kt[count[b]] = keys[i];
-      vt[count[b]++] = vals[i];
-    }
-    keys.swap(kt);
-    vals.swap(vt);
+// Sorts items by their high 32 bits, stably (LSD radix, 8-bit digits): the histograms of all four digits from one
+// read, and a digit that all items share is skipped. Items of 8 bytes move in one store, not a key's and a value's.
+void radix_sort(std::vector<uint64_t>& items, std::vector<uint64_t>& tmp) {
+  const size_t n = items.size();
+  tmp.resize(n);
+  uint32_t count[4][257] = {};
+  for (size_t i = 0; i < n; ++i) {
+    const uint32_t key = static_cast<uint32_t>(items[i] >> 32);
+    for (int d = 0; d < 4; ++d) ++count[d][((key >> (8 * d)) & 255u) + 1];
+  }
+  for (int d = 0; d < 4; ++d) {
+    uint32_t* c = count[d];
+    if (std::find(c + 1, c + 257, static_cast<uint32_t>(n)) != c + 257) continue;  // one bucket holds them all
+    for (int b = 0; b < 256; ++b) c[b + 1] += c[b];
+    const int shift = 32 + 8 * d;
+    for (size_t i = 0; i < n; ++i) tmp[c[(items[i] >> shift) & 255u]++] = items[i];
+    items.swap(tmp);
   }
 }
 
@@ -1436,13 +1437,20 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   // Depth order of the live Gaussians, ties by index.
   auto& ids = ws.live_ids;
   ids.clear();
-  for (int64_t i = 0; i < N; ++i)
-    if (live[i]) ids.push_back(static_cast<int32_t>(i));
   if constexpr (std::is_same_v<S, float>) {
-    ws.keys.resize(ids.size());
-    for (size_t j = 0; j < ids.size(); ++j) std::memcpy(&ws.keys[j], &ws.depth[ids[j]], 4);  // z > 0: bits sort as uint
-    radix_sort(ws.keys, ids, ws.keys_tmp, ws.order_tmp);
+    ws.items.clear();
+    for (int64_t i = 0; i < N; ++i) {
+      if (!live[i]) continue;
+      uint32_t key;
+      std::memcpy(&key, &ws.depth[i], 4);  // z > 0: its bits sort as an unsigned integer
+      ws.items.push_back(static_cast<uint64_t>(key) << 32 | static_cast<uint64_t>(i));
+    }
+    radix_sort(ws.items, ws.items_tmp);
+    ids.resize(ws.items.size());
+    for (size_t j = 0; j < ids.size(); ++j) ids[j] = static_cast<int32_t>(ws.items[j]);
   } else {
+    for (int64_t i = 0; i < N; ++i)
+      if (live[i]) ids.push_back(static_cast<int32_t>(i));
     std::stable_sort(ids.begin(), ids.end(), [&](int32_t p, int32_t q) { return ws.depth[p] < ws.depth[q]; });
   }
   timer.lap("sort");
