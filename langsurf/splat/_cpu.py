@@ -129,8 +129,8 @@ class _Rasterize(torch.autograd.Function):
         args = (camera.viewmat, camera.K, int(camera.width), int(camera.height), float(camera.near), float(camera.far))
         problems, out = ext.forward(means, quats, scales, opacities, colors, channels, background, *args, sh_degree)
         check_values(problems)
-        color, chan, alpha, depth, normal, plane, means2d, radii, geom, feats, offsets, ids, tfinal, last = out
-        ctx.save_for_backward(means, quats, scales, opacities, colors, channels, background, geom, feats, offsets, ids, tfinal, last)
+        color, chan, alpha, depth, normal, plane, means2d, radii, *state = out  # state: what the backward reads
+        ctx.save_for_backward(means, quats, scales, opacities, colors, channels, background, *state)
         ctx.args = args
         ctx.sh_degree = sh_degree
         ctx.mark_non_differentiable(means2d, radii)

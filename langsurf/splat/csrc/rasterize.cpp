@@ -13,12 +13,12 @@
 //                   AVX2 ones, four SSE2 or NEON ones), composited branch-free, then its features blended in
 //                   registers; the tile's outputs are buffered and copied out a tile row at a time; images are
 //                   planar [channels, H, W]
-//   backward: the same tiles back to front (per Gaussian, the blocks it meets found at once, its gradient sums in
-//   registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
+//   backward: the same tiles back to front (per Gaussian, the blocks it meets as the forward found them, kept per
+//   Gaussian-tile pair in 16 bits; its gradient sums in registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
 //   Gaussian (16 per step) the backward of the projection, SH and geometry down to means, quats, scales,
 //   opacities, colours.
 // Parallel phases run on a small sleeping thread pool (ThreadPool), not OpenMP.
-// Memory is O(pixels + Gaussians + Gaussian-tile pairs x 4 bytes), plus per thread O(one tile's Gaussians).
+// Memory is O(pixels + Gaussians + Gaussian-tile pairs x 6 bytes), plus per thread O(one tile's Gaussians).
 // Templated on float and double; the double path exists for gradcheck and exact comparisons in tests.
 // Set LANGSURF_RASTER_PROFILE=1 to print per-phase times to stderr.
 
@@ -1270,7 +1270,9 @@ class BlockLists {
  public:
   // Also prefetches each Gaussian's feature record (F values), which the tile reads after the lists are built:
   // the records are scattered over memory, and waiting for them was a fifth of the forward's time.
-  void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, const TileFrame<S>& tf) {
+  // hits[k]: the blocks_hit bits of the tile's k-th Gaussian, kept for the backward.
+  void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, const TileFrame<S>& tf,
+             int16_t* hits) {
     using Mk = VM<S>;
     cap_ = std::max(count, 1);
     grow(pos_, static_cast<size_t>(TILE) * cap_);
@@ -1286,7 +1288,9 @@ class BlockLists {
       }
       const S* g = geom + GEOM * static_cast<int64_t>(ids[k]);
       gauss_[k] = {g[0], g[1], g[5], Quadratic<S>::of_conic(g[2], g[3], g[4]), ids[k]};
-      const Mk hit = tf.mask_of_bits(blocks_hit(g, tf));
+      const uint32_t bits = blocks_hit(g, tf);
+      hits[k] = static_cast<int16_t>(bits);
+      const Mk hit = tf.mask_of_bits(bits);
       // Written to every block, kept only where it hits: no branch to mispredict.
       for (int b = 0; b < TILE; ++b) pos_[static_cast<size_t>(b) * cap_ + size[b]] = k;
       size -= hit;  // a hit is -1
@@ -1491,7 +1495,9 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   }
   offsets[ntiles] = total;
   auto tile_ids_t = torch::empty({total}, iopt);
+  auto tile_hits_t = torch::empty({total}, torch::TensorOptions().dtype(torch::kInt16));
   int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
+  int16_t* tile_hits = tile_hits_t.data_ptr<int16_t>();  // per pair: the blocks of the tile it meets (blocks_hit)
   parallel_items(nthreads, runs, [&](int, int64_t run) {
     int32_t* cursor = ws.run_counts.data() + run * ntiles;
     int j0, j1;
@@ -1549,7 +1555,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       tf.set(tx * TILE, ty * TILE, std::min(TILE, W - tx * TILE), std::min(TILE, H - ty * TILE));
       const int begin = offsets[tIdx], count = offsets[tIdx + 1] - begin;
-      blocks.build(geom, feats, F, tile_ids + begin, count, tf);
+      blocks.build(geom, feats, F, tile_ids + begin, count, tf, tile_hits + begin);
       grow(wbuf, count);
       grow(wid, count);
       for (int bk = 0; bk < TILE; ++bk) {
@@ -1619,7 +1625,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   timer.lap("raster");
   timer.report("forward");
   return {0, {color_t, chan_t, alpha_t, depth_t, normal_t, plane_t, means2d_t, radii_t, geom_t, feats_t, offsets_t,
-             tile_ids_t, tfinal_t, last_t}};
+             tile_ids_t, tile_hits_t, tfinal_t, last_t}};
 }
 
 // The gradients of one Gaussian (or 16) w.r.t. its position, rotation, scale and colour coefficients.
@@ -1749,10 +1755,11 @@ struct TileState {
 };
 
 // The backward of one Gaussian (position kk in the tile's list) over the tile's blocks: updates T and Racc, and
-// fills acc with its per-lane gradient sums (GRAD_GEOM screen-space terms, then the F features). Returns false
-// if it contributed to no pixel (acc is then untouched). NF > 0 fixes F at compile time (unrolled loops).
+// fills acc with its per-lane gradient sums (GRAD_GEOM screen-space terms, then the F features). hit: the blocks it
+// meets (the forward's blocks_hit). Returns false if it contributed to no pixel (acc is then untouched). NF > 0
+// fixes F at compile time (unrolled loops).
 template <typename S, int NF>
-inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* f, int kk, VF<S>* acc) {
+inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* f, int kk, uint32_t hit, VF<S>* acc) {
   using V = VF<S>;
   using Mk = VM<S>;
   const int F = NF > 0 ? NF : F_any;
@@ -1774,7 +1781,7 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   int hit_blocks[TILE];
   V hit_t[TILE], hit_e[TILE];
   int nhit = 0;
-  for (uint32_t bits = blocks_hit(g, tf) & lane_bits(lt(kv, ts.block_last)); bits != 0; bits &= bits - 1) {
+  for (uint32_t bits = hit & lane_bits(lt(kv, ts.block_last)); bits != 0; bits &= bits - 1) {
     const int b = __builtin_ctz(bits);
     const V t = quad.eval(tf.px[b] - mx, tf.py[b] - my);
     hit_blocks[nhit] = b;
@@ -1831,12 +1838,12 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
 // backward_gaussian with F fixed at compile time for the feature counts of the training stages (3 + C + 5:
 // C = 0 in stage 1, 9 language latents in stage 2, 12 with instance features in stage 3), any F otherwise.
 template <typename S>
-inline bool backward_dispatch(int F, TileState<S>& ts, const S* g, const S* f, int kk, VF<S>* acc) {
+inline bool backward_dispatch(int F, TileState<S>& ts, const S* g, const S* f, int kk, uint32_t hit, VF<S>* acc) {
   switch (F) {
-    case 8: return backward_gaussian<S, 8>(F, ts, g, f, kk, acc);
-    case 17: return backward_gaussian<S, 17>(F, ts, g, f, kk, acc);
-    case 20: return backward_gaussian<S, 20>(F, ts, g, f, kk, acc);
-    default: return backward_gaussian<S, 0>(F, ts, g, f, kk, acc);
+    case 8: return backward_gaussian<S, 8>(F, ts, g, f, kk, hit, acc);
+    case 17: return backward_gaussian<S, 17>(F, ts, g, f, kk, hit, acc);
+    case 20: return backward_gaussian<S, 20>(F, ts, g, f, kk, hit, acc);
+    default: return backward_gaussian<S, 0>(F, ts, g, f, kk, hit, acc);
   }
 }
 
@@ -1844,6 +1851,7 @@ template <typename S>
 std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& cam, torch::TensorOptions fopt,
                                          const torch::Tensor& geom_t, const torch::Tensor& feats_t,
                                          const torch::Tensor& offsets_t, const torch::Tensor& tile_ids_t,
+                                         const torch::Tensor& tile_hits_t,
                                          const torch::Tensor& tfinal_t, const torch::Tensor& last_t,
                                          const std::vector<torch::Tensor>& grads_in) {
   Timer timer;
@@ -1857,6 +1865,7 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
   const S* feats = feats_t.data_ptr<S>();
   const int32_t* offsets = offsets_t.data_ptr<int32_t>();
   const int32_t* tile_ids = tile_ids_t.data_ptr<int32_t>();
+  const int16_t* tile_hits = tile_hits_t.data_ptr<int16_t>();
   const S* tfinal = tfinal_t.data_ptr<S>();
   const int32_t* lastp = last_t.data_ptr<int32_t>();
   // Upstream gradients as autograd gives them: color [3,H,W], channels [C,H,W], alpha, depth, normal [3,H,W], plane.
@@ -1939,7 +1948,9 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
           for (size_t b = 0; b < G * sizeof(S); b += 64) __builtin_prefetch(ga + b, 1);
         }
         const int64_t id = tile_ids[begin + kk];
-        const bool touched = backward_dispatch(F, tile, geom + GEOM * id, feats + static_cast<int64_t>(F) * id, kk, dacc.data());
+        const uint32_t hit = static_cast<uint16_t>(tile_hits[begin + kk]);
+        const bool touched =
+            backward_dispatch(F, tile, geom + GEOM * id, feats + static_cast<int64_t>(F) * id, kk, hit, dacc.data());
         if (!touched) continue;
         S* out = gbuf + static_cast<size_t>(id) * G;
         const bool first = !seen[id];
@@ -2103,7 +2114,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means, torch::Tensor
                                               torch::Tensor background, torch::Tensor viewmat, torch::Tensor K,
                                               int64_t width, int64_t height, double near, double far,
                                               int64_t sh_degree, torch::Tensor geom, torch::Tensor feats,
-                                              torch::Tensor offsets, torch::Tensor tile_ids, torch::Tensor tfinal,
+                                              torch::Tensor offsets, torch::Tensor tile_ids, torch::Tensor tile_hits,
+                                              torch::Tensor tfinal,
                                               torch::Tensor last, std::vector<std::optional<torch::Tensor>> upstream) {
   std::vector<torch::Tensor> grads;  // None (an output not in the loss) becomes an undefined tensor = zero
   for (auto& g : upstream) grads.push_back(g.has_value() ? *g : torch::Tensor());
@@ -2116,7 +2128,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means, torch::Tensor
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_backward", [&] {
     auto P = make_params<scalar_t>(means, quats, scales, opac, colors, channels, background, sh_degree);
     Camera<scalar_t> cam(viewmat, K, width, height, near, far);
-    out = backward_impl<scalar_t>(P, cam, means.options(), geom, feats, offsets, tile_ids, tfinal, last, grads);
+    out = backward_impl<scalar_t>(P, cam, means.options(), geom, feats, offsets, tile_ids, tile_hits, tfinal, last,
+                                  grads);
   });
   return out;
 }
