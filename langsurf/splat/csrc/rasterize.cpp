@@ -1273,12 +1273,10 @@ class BlockLists {
   // hits[k]: the blocks_hit bits of the tile's k-th Gaussian, kept for the backward.
   void build(const S* geom, const S* feats, int F, const int32_t* ids, int count, const TileFrame<S>& tf,
              int16_t* hits) {
-    using Mk = VM<S>;
-    cap_ = std::max(count, 1);
-    grow(pos_, static_cast<size_t>(TILE) * cap_);
-    grow(gauss_, static_cast<size_t>(cap_));
+    stride_ = count + TILE;  // room for a whole-vector store past a full list's end
+    grow(pos_, static_cast<size_t>(TILE) * stride_);
+    grow(gauss_, static_cast<size_t>(std::max(count, 1)));
     const int64_t feat_bytes = static_cast<int64_t>(F) * sizeof(S);
-    Mk size = Mk{} + 0;  // lane b: block b's list length
     for (int k = 0; k < count; ++k) {
       if (k + 8 < count) {
         __builtin_prefetch(geom + GEOM * static_cast<int64_t>(ids[k + 8]));
@@ -1288,24 +1286,44 @@ class BlockLists {
       }
       const S* g = geom + GEOM * static_cast<int64_t>(ids[k]);
       gauss_[k] = {g[0], g[1], g[5], Quadratic<S>::of_conic(g[2], g[3], g[4]), ids[k]};
-      const uint32_t bits = blocks_hit(g, tf);
-      hits[k] = static_cast<int16_t>(bits);
-      const Mk hit = tf.mask_of_bits(bits);
-      // Written to every block, kept only where it hits: no branch to mispredict.
-      for (int b = 0; b < TILE; ++b) pos_[static_cast<size_t>(b) * cap_ + size[b]] = k;
-      size -= hit;  // a hit is -1
+      hits[k] = static_cast<int16_t>(blocks_hit(g, tf));
     }
-    for (int b = 0; b < TILE; ++b) size_[b] = static_cast<int>(size[b]);
+    std::fill(size_, size_ + TILE, 0);
+    int k = 0;
+#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
+    // 16 Gaussians at a time: per block, the positions whose bit is set, packed by one compress and stored as a
+    // whole vector (its lanes past the list's end are overwritten by the next entries, or never read).
+    const __m512i lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    for (; k < count; k += TILE) {
+      const __mmask16 valid = count - k >= TILE ? 0xFFFF : static_cast<__mmask16>((1u << (count - k)) - 1);
+      const __m512i h = _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(valid, hits + k));
+      const __m512i positions = _mm512_add_epi32(lanes, _mm512_set1_epi32(k));
+      for (int b = 0; b < TILE; ++b) {
+        const __mmask16 in_block = _mm512_test_epi32_mask(h, _mm512_set1_epi32(1 << b));
+        _mm512_storeu_si512(pos_.data() + static_cast<size_t>(b) * stride_ + size_[b],
+                            _mm512_maskz_compress_epi32(in_block, positions));
+        size_[b] += __builtin_popcount(in_block);
+      }
+    }
+#endif
+    for (; k < count; ++k) {
+      const uint32_t bits = static_cast<uint16_t>(hits[k]);
+      // Written to every block, kept only where it hits: no branch to mispredict.
+      for (int b = 0; b < TILE; ++b) {
+        pos_[static_cast<size_t>(b) * stride_ + size_[b]] = k;
+        size_[b] += (bits >> b) & 1;
+      }
+    }
   }
-  const int32_t* block(int b) const { return pos_.data() + static_cast<size_t>(b) * cap_; }
+  const int32_t* block(int b) const { return pos_.data() + static_cast<size_t>(b) * stride_; }
   int size(int b) const { return size_[b]; }
   const TileGaussian<S>& gaussian(int k) const { return gauss_[k]; }
 
  private:
-  std::vector<int32_t> pos_;  // [TILE][cap_]
-  std::vector<TileGaussian<S>> gauss_;  // [cap_]
+  std::vector<int32_t> pos_;  // [TILE][stride_]
+  std::vector<TileGaussian<S>> gauss_;  // [count]
   int size_[TILE] = {};
-  int cap_ = 0;
+  int stride_ = 0;
 };
 
 // out[c0 + c] = sum_j w[j] * x(j)[c0 + c] for NC channels, the sums held in registers. x(j)[c] is a scalar
