@@ -468,12 +468,12 @@ inline VF<S> transpose_sum(const VF<S>* v) {
       // Round k adds lanes l and l ^ (8 >> k) of pairs of vectors, keeping x's sums where that bit of l is 0 and y's
       // where it is 1: a blend (any of two ports) and a two-source permute (the one shuffle port) per output, half
       // the shuffles of two permutes. Lane l of the last round holds the sum of v[bit-reversal of l].
-      static const __m512i swap[4] = {
+      const __m512i swap[4] = {
           _mm512_setr_epi32(8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23),
           _mm512_setr_epi32(4, 5, 6, 7, 16, 17, 18, 19, 12, 13, 14, 15, 24, 25, 26, 27),
           _mm512_setr_epi32(2, 3, 16, 17, 6, 7, 20, 21, 10, 11, 24, 25, 14, 15, 28, 29),
           _mm512_setr_epi32(1, 16, 3, 18, 5, 20, 7, 22, 9, 24, 11, 26, 13, 28, 15, 30)};
-      static const __mmask16 high[4] = {0xFF00, 0xF0F0, 0xCCCC, 0xAAAA};
+      constexpr __mmask16 high[4] = {0xFF00, 0xF0F0, 0xCCCC, 0xAAAA};
       __m512 x[TILE];
       for (int i = 0; i < TILE; ++i) x[i] = reinterpret_cast<__m512>(v[i]);
 #pragma GCC unroll 4
@@ -482,7 +482,7 @@ inline VF<S> transpose_sum(const VF<S>* v) {
         for (int i = 0; i < n / 2; ++i)
           x[i] = _mm512_add_ps(_mm512_mask_blend_ps(high[k], x[2 * i], x[2 * i + 1]),
                                _mm512_permutex2var_ps(x[2 * i], swap[k], x[2 * i + 1]));
-      static const __m512i bit_reversal = _mm512_setr_epi32(0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15);
+      const __m512i bit_reversal = _mm512_setr_epi32(0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15);
       return reinterpret_cast<V>(_mm512_permutexvar_ps(bit_reversal, x[0]));
     }
 #endif
@@ -1358,14 +1358,49 @@ inline void weighted_sum_dispatch(int nc, const VF<S>* w, int n, const X& x, int
   }
 }
 
-// out[c] = sum_j w[j] * x(j)[c] for all F channels, in as few register-sized chunks as possible.
-template <typename S, typename X>
+// The first channel of chunk k when F channels are cut into `chunks` chunks as even as possible.
+constexpr int chunk_begin(int F, int chunks, int k) {
+  int c0 = 0;
+  for (int i = 0; i < k; ++i) c0 += (F - c0 + (chunks - i) - 1) / (chunks - i);
+  return c0;
+}
+
+template <typename S, int NF, int K, typename X>
+inline void weighted_sums_fixed(const VF<S>* w, int n, const X& x, VF<S>* out) {
+  constexpr int chunks = (NF + SUM_CHUNK - 1) / SUM_CHUNK;
+  if constexpr (K < chunks) {
+    constexpr int c0 = chunk_begin(NF, chunks, K), nc = chunk_begin(NF, chunks, K + 1) - c0;
+    weighted_sum_chunk<S, nc>(w, n, x, c0, out);
+    weighted_sums_fixed<S, NF, K + 1>(w, n, x, out);
+  }
+}
+
+// out[c] = sum_j w[j] * x(j)[c] for all F channels, in as few register-sized chunks as possible. NF > 0: F = NF
+// known at compile time, so every channel's offset is a constant; with offsets known only at run time the loops ran
+// out of registers and reloaded them from the stack.
+template <int NF, typename S, typename X>
 inline void weighted_sums(const VF<S>* w, int n, int F, const X& x, VF<S>* out) {
-  const int chunks = (F + SUM_CHUNK - 1) / SUM_CHUNK;
-  for (int k = 0, c0 = 0; k < chunks; ++k) {
-    const int nc = (F - c0 + (chunks - k) - 1) / (chunks - k);  // chunks as even as possible
-    weighted_sum_dispatch<S>(nc, w, n, x, c0, out);
-    c0 += nc;
+  if constexpr (NF > 0) {
+    weighted_sums_fixed<S, NF, 0>(w, n, x, out);
+  } else {
+    const int chunks = (F + SUM_CHUNK - 1) / SUM_CHUNK;
+    for (int k = 0; k < chunks; ++k) {
+      const int c0 = chunk_begin(F, chunks, k);
+      weighted_sum_dispatch<S>(chunk_begin(F, chunks, k + 1) - c0, w, n, x, c0, out);
+    }
+  }
+}
+
+// fn(std::integral_constant<int, NF>{}): NF = F for the feature counts of the training stages (3 + C + 5: C = 0 in
+// stage 1, 9 language latents in stage 2, 12 with instance features in stage 3), so that their loops over the
+// features are unrolled with constant offsets; NF = 0 (F at run time) otherwise.
+template <typename Fn>
+inline auto with_feature_count(int F, Fn&& fn) {
+  switch (F) {
+    case 8: return fn(std::integral_constant<int, 8>{});
+    case 17: return fn(std::integral_constant<int, 17>{});
+    case 20: return fn(std::integral_constant<int, 20>{});
+    default: return fn(std::integral_constant<int, 0>{});
   }
 }
 
@@ -1617,7 +1652,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
           }
         }
         const auto features_of = [&](int j) { return feats + static_cast<int64_t>(F) * wid[j]; };
-        weighted_sums<S>(wbuf.data(), n, F, features_of, acc.data());
+        with_feature_count(F, [&](auto nf) { weighted_sums<nf(), S>(wbuf.data(), n, F, features_of, acc.data()); });
         // The block's place in the tile buffers.
         const int o = BLOCK * (bk / BLOCK) * TILE + BLOCK * (bk % BLOCK);
         const V T = T_loop;
@@ -1848,21 +1883,9 @@ inline bool backward_gaussian(int F_any, TileState<S>& ts, const S* g, const S* 
   acc[4] = S(-0.5) * sum_yy;
   acc[5] = sum_op;
   // d/d(feature) = sum over its pixels of weight x upstream gradient.
-  weighted_sums<S>(block_weight, nused, F, [&](int i) { return PlanarBlock<S>{ts.gpix + used_blocks[i]}; },
-                   acc + GRAD_GEOM);
+  weighted_sums<NF, S>(block_weight, nused, F, [&](int i) { return PlanarBlock<S>{ts.gpix + used_blocks[i]}; },
+                       acc + GRAD_GEOM);
   return true;
-}
-
-// backward_gaussian with F fixed at compile time for the feature counts of the training stages (3 + C + 5:
-// C = 0 in stage 1, 9 language latents in stage 2, 12 with instance features in stage 3), any F otherwise.
-template <typename S>
-inline bool backward_dispatch(int F, TileState<S>& ts, const S* g, const S* f, int kk, uint32_t hit, VF<S>* acc) {
-  switch (F) {
-    case 8: return backward_gaussian<S, 8>(F, ts, g, f, kk, hit, acc);
-    case 17: return backward_gaussian<S, 17>(F, ts, g, f, kk, hit, acc);
-    case 20: return backward_gaussian<S, 20>(F, ts, g, f, kk, hit, acc);
-    default: return backward_gaussian<S, 0>(F, ts, g, f, kk, hit, acc);
-  }
 }
 
 template <typename S>
@@ -1967,8 +1990,10 @@ std::vector<torch::Tensor> backward_impl(const Params<S>& P, const Camera<S>& ca
         }
         const int64_t id = tile_ids[begin + kk];
         const uint32_t hit = static_cast<uint16_t>(tile_hits[begin + kk]);
-        const bool touched =
-            backward_dispatch(F, tile, geom + GEOM * id, feats + static_cast<int64_t>(F) * id, kk, hit, dacc.data());
+        const bool touched = with_feature_count(F, [&](auto nf) {
+          return backward_gaussian<S, nf()>(F, tile, geom + GEOM * id, feats + static_cast<int64_t>(F) * id, kk, hit,
+                                            dacc.data());
+        });
         if (!touched) continue;
         S* out = gbuf + static_cast<size_t>(id) * G;
         const bool first = !seen[id];
