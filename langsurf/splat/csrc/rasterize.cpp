@@ -1411,6 +1411,51 @@ struct PlanarBlock {
   const VF<S>& operator[](int c) const { return p[c * TILE]; }
 };
 
+// The forward's outputs for a run of consecutive tiles of one tile row, [planes][TILE rows][pitch] and the last
+// contributors [TILE rows][pitch], copied out to the images when the run ends: each plane's rows then go out one
+// after another, a sequential stream that the hardware prefetcher follows. Copied out tile by tile, the 22 planes'
+// 16 rows were hundreds of short streams, each cache line waiting for its read-for-ownership: that was 13% of the
+// forward (measured by leaving the copy out).
+template <typename S>
+class OutputBand {
+ public:
+  // pitch: the image width rounded up to whole tiles (whole 4x4 blocks are stored).
+  OutputBand(const std::vector<S*>& images, int32_t* last, int W, int H, int pitch)
+      : images_(images), last_(last), W_(W), H_(H), pitch_(pitch),
+        band_(images.size() * TILE * static_cast<size_t>(pitch)), band_last_(TILE * static_cast<size_t>(pitch)) {}
+  // Makes tile (tx, ty) part of the run, copying out the run first if the tile does not extend it.
+  void add_tile(int tx, int ty) {
+    if (ty != ty_ || (tx != x1_ && tx != x0_ - 1)) {
+      flush();
+      ty_ = ty, x0_ = x1_ = tx;
+    }
+    x0_ = std::min(x0_, tx), x1_ = std::max(x1_, tx + 1);
+  }
+  // Row 0 of plane q (or of the last contributors) of the band; tile tx starts TILE * tx further.
+  S* plane(int q) { return band_.data() + q * TILE * static_cast<size_t>(pitch_); }
+  int32_t* last() { return band_last_.data(); }
+  int pitch() const { return pitch_; }
+  void flush() {
+    if (ty_ < 0 || x1_ <= x0_) return;
+    const int c0 = TILE * x0_, width = std::min(TILE * x1_, W_) - c0, rows = std::min(TILE, H_ - TILE * ty_);
+    const int64_t row0 = static_cast<int64_t>(TILE) * ty_;
+    for (size_t q = 0; q < images_.size(); ++q)
+      for (int r = 0; r < rows; ++r)
+        std::memcpy(images_[q] + (row0 + r) * W_ + c0, plane(static_cast<int>(q)) + r * pitch_ + c0, sizeof(S) * width);
+    for (int r = 0; r < rows; ++r)
+      std::memcpy(last_ + (row0 + r) * W_ + c0, band_last_.data() + r * pitch_ + c0, sizeof(int32_t) * width);
+    ty_ = -1;
+  }
+
+ private:
+  const std::vector<S*>& images_;
+  int32_t* last_;
+  const int W_, H_, pitch_;
+  std::vector<S> band_;
+  std::vector<int32_t> band_last_;
+  int ty_ = -1, x0_ = 0, x1_ = 0;  // the run: tiles x0_ .. x1_ - 1 of tile row ty_
+};
+
 // Returns the ValueProblem bits and, when there are none, the images and the state the backward needs.
 template <typename S>
 std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, const Camera<S>& cam,
@@ -1593,12 +1638,10 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
   pool().run(nthreads, [&](int t) {
     using V = VF<S>;
     using Mk = VM<S>;
-    // A tile's outputs, [F + 2][TILE][TILE] and [TILE][TILE], written block by block, then copied out a tile row
-    // at a time (one cache line each): storing each block's rows of 4 pixels straight into the images was ~0.3 ms
-    // (5%) slower. (Streaming stores past the caches made the forward 11% faster still, but a training iteration
-    // 9% slower: the loss then reads the images from memory. bench/stage1_ab.py measures that.)
-    std::vector<S> out_tile(static_cast<size_t>(F + 2) * TILE_PX);
-    std::vector<int32_t> last_tile(TILE_PX);
+    // The outputs are written block by block into the band, then copied out. (Streaming stores past the caches
+    // made the forward faster, but a training iteration 9% slower: the loss then reads the images from memory.
+    // bench/stage1_ab.py measures that.)
+    OutputBand<S> band(planes, lastp, W, H, TILE * cam.tiles_x);
     TileFrame<S> tf;
     BlockLists<S> blocks;
     std::vector<V> wbuf;  // [entries of one block] blending weight of each contributing Gaussian, per pixel
@@ -1607,6 +1650,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
     for (int64_t tIdx; tiles.next(t, tIdx);) {
       const int tx = tIdx % cam.tiles_x, ty = tIdx / cam.tiles_x;
       tf.set(tx * TILE, ty * TILE, std::min(TILE, W - tx * TILE), std::min(TILE, H - ty * TILE));
+      band.add_tile(tx, ty);
       const int begin = offsets[tIdx], count = offsets[tIdx + 1] - begin;
       blocks.build(geom, feats, F, tile_ids + begin, count, tf, tile_hits + begin);
       grow(wbuf, count);
@@ -1653,27 +1697,17 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
         }
         const auto features_of = [&](int j) { return feats + static_cast<int64_t>(F) * wid[j]; };
         with_feature_count(F, [&](auto nf) { weighted_sums<nf(), S>(wbuf.data(), n, F, features_of, acc.data()); });
-        // The block's place in the tile buffers.
-        const int o = BLOCK * (bk / BLOCK) * TILE + BLOCK * (bk % BLOCK);
+        // The block's place in the band.
+        const int pitch = band.pitch(), o = BLOCK * (bk / BLOCK) * pitch + tf.x0 + BLOCK * (bk % BLOCK);
         const V T = T_loop;
-        store_block(last_tile.data() + o, TILE, last_loop);
-        for (int ch = 0; ch < 3; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch] + T * bg[ch]);
-        for (int ch = 3; ch < F; ++ch) store_block(out_tile.data() + ch * TILE_PX + o, TILE, acc[ch]);
-        store_block(out_tile.data() + F * TILE_PX + o, TILE, T);
-        store_block(out_tile.data() + (F + 1) * TILE_PX + o, TILE, S(1) - T);
-      }
-      const int64_t o = static_cast<int64_t>(tf.y0) * W + tf.x0;
-      for (int r = 0; r < tf.th; ++r) {
-        std::memcpy(lastp + o + r * W, last_tile.data() + r * TILE, sizeof(int32_t) * tf.tw);
-        for (int q = 0; q < F + 2; ++q) {
-          const S* src = out_tile.data() + q * TILE_PX + r * TILE;
-          if (tf.tw == TILE)
-            store_vf(planes[q] + o + r * W, load_vf(src));
-          else
-            std::memcpy(planes[q] + o + r * W, src, sizeof(S) * tf.tw);
-        }
+        store_block(band.last() + o, pitch, last_loop);
+        for (int ch = 0; ch < 3; ++ch) store_block(band.plane(ch) + o, pitch, acc[ch] + T * bg[ch]);
+        for (int ch = 3; ch < F; ++ch) store_block(band.plane(ch) + o, pitch, acc[ch]);
+        store_block(band.plane(F) + o, pitch, T);
+        store_block(band.plane(F + 1) + o, pitch, S(1) - T);
       }
     }
+    band.flush();
   });
   timer.lap("raster");
   timer.report("forward");
