@@ -165,6 +165,7 @@ LANGSURF_SPLIT_OPERATOR(/)
 LANGSURF_SPLIT_OPERATOR(&)
 LANGSURF_SPLIT_OPERATOR(|)
 LANGSURF_SPLIT_OPERATOR(<<)
+LANGSURF_SPLIT_OPERATOR(>>)
 #undef LANGSURF_SPLIT_OPERATOR
 template <typename R, int K>
 inline Split<R, K> operator-(const Split<R, K>& a) {
@@ -361,14 +362,35 @@ inline uint32_t lane_bits(M m) {
   return bits;
 }
 
-// Per lane (one row each): does the row segment [first, last] of pixel centres meet the ellipse's chord on the
-// row, which has this centre and squared half-width? Conservative (a small margin), so only rows without any
-// alpha >= 1/255 are skipped.
+// Lane-wise square root, truncation toward zero to integers, and OR of all lanes.
 template <typename S>
-inline VM<S> row_hits_ellipse(VF<S> centre, VF<S> half2, S first, S last) {
-  const VF<S> left = first - centre - S(1e-2), right = centre - last - S(1e-2);
-  const VF<S> h2 = half2 * S(1.0002) + S(1e-4);
-  return ~((gt(left, S(0)) & gt(left * left, h2)) | (gt(right, S(0)) & gt(right * right, h2)) | lt(half2, S(-1e-4)));
+inline VF<S> vsqrt(VF<S> x) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<S, float>) return reinterpret_cast<VF<float>>(_mm512_sqrt_ps(reinterpret_cast<__m512>(x)));
+#elif defined(__AVX__)
+  if constexpr (std::is_same_v<S, float>)
+    return by_register<VF<float>>([](auto y) { return decltype(y)(_mm256_sqrt_ps(__m256(y))); }, x);
+#endif
+  VF<S> r;
+  for (int l = 0; l < TILE; ++l) r[l] = std::sqrt(x[l]);
+  return r;
+}
+template <typename S>
+inline VM<S> vtrunc(VF<S> x) {
+  using I = decltype(reg(VM<S>{}, 0));
+  return by_register<VM<S>>([](auto y) { return __builtin_convertvector(y, I); }, x);
+}
+template <typename M>
+inline uint32_t or_lanes(M m) {
+#if defined(__AVX512F__)
+  if constexpr (sizeof(M) == 64 && !is_split<M> && sizeof(m[0]) == 4)
+    return static_cast<uint32_t>(_mm512_reduce_or_epi32(reinterpret_cast<__m512i>(m)));
+#endif
+  auto r = reg(m, 0);
+  for (int k = 1; k < SplitInfo<M>::K; ++k) r |= reg(m, k);
+  uint32_t bits = 0;
+  for (size_t l = 0; l < sizeof(r) / sizeof(r[0]); ++l) bits |= static_cast<uint32_t>(r[l]);
+  return bits;
 }
 
 // A tile's pixels as 16 blocks of 4x4, one VF each: block b covers columns 4 (b % 4) .. +3 and rows 4 (b / 4) .. +3
@@ -385,9 +407,13 @@ struct TileFrame {
   VF<S> centre_y;  // lane r: the pixel centre y of row r of the tile
   VF<S> rowv, lane_u, lane_v;  // lane l: l, l % 4 and l / 4
   VM<S> lane_bit;  // lane l: 1 << l
+  VM<S> row_shift;  // lane r: 4 (r / 4), where row r's bits go in a mask of blocks
 
   TileFrame() {
-    for (int l = 0; l < TILE; ++l) rowv[l] = S(l), lane_u[l] = S(l % BLOCK), lane_v[l] = S(l / BLOCK), lane_bit[l] = 1 << l;
+    for (int l = 0; l < TILE; ++l) {
+      rowv[l] = S(l), lane_u[l] = S(l % BLOCK), lane_v[l] = S(l / BLOCK), lane_bit[l] = 1 << l;
+      row_shift[l] = BLOCK * (l / BLOCK);
+    }
   }
   // Whole vectors only: setting lanes one at a time through memory stalls on every read of the vector after.
   void set(int x0_, int y0_, int tw_, int th_) {
@@ -411,24 +437,32 @@ struct TileFrame {
   }
 };
 
-// Bit b set iff block b of the tile (rows below th and columns right of tw left out) holds a pixel centre on a row
-// within ey of the centre of the Gaussian g (a GEOM record) and on its ellipse's chord of that row (conservative,
-// as row_hits_ellipse): the rows are tested 16 at once (one per lane), once per column of blocks.
+// Bit b set iff block b of the tile holds a pixel centre on a row within ey of the centre of the Gaussian g (a GEOM
+// record), on the tile's rows below th, and on its ellipse's chord of that row, widened by a small margin: only
+// blocks without any alpha >= 1/255 are left out (and blocks right of the image may be set). The rows are done 16 at
+// once (one per lane): a row's chord gives the first and last column of blocks it meets, as 4 bits, which go to the
+// row's row of blocks; the rows' bits are OR-ed together.
 template <typename S>
 inline uint32_t blocks_hit(const S* g, const TileFrame<S>& tf) {
+  using V = VF<S>;
+  using I = VM<S>;
+  using E = Elem<I>;
   const S mx = g[0], my = g[1], A = g[2], B = g[3], Cc = g[4], ey = g[6], ey2 = g[7];
   const S cy = my - S(tf.y0);
-  const VF<S> dy = tf.centre_y - my;
-  const VM<S> rows = ge(tf.rowv, cy - ey - S(0.5)) & le(tf.rowv, cy + ey - S(0.5)) & lt(tf.rowv, S(tf.th));
-  const VF<S> centre = mx - (B / A) * dy, half2 = (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A));
-  uint32_t bits = 0;
-  for (int q = 0; q < BLOCK && BLOCK * q < tf.tw; ++q) {
-    const S first = S(tf.x0 + BLOCK * q) + S(0.5), last = S(tf.x0 + std::min(BLOCK * q + BLOCK, tf.tw) - 1) + S(0.5);
-    uint32_t m = lane_bits(rows & row_hits_ellipse(centre, half2, first, last));  // bit r: row r
-    m |= m >> 1, m |= m >> 2;  // bit 4 R: any of rows 4 R .. 4 R + 3
-    bits |= (m & 0x1111u) << q;
-  }
-  return bits;
+  const V dy = tf.centre_y - my;
+  const V half2 = (ey2 - dy * dy) * ((A * Cc - B * B) / (A * A));  // the chord's squared half-width
+  const I rows = ge(tf.rowv, cy - ey - S(0.5)) & le(tf.rowv, cy + ey - S(0.5)) & lt(tf.rowv, S(tf.th)) &
+                 ge(half2, S(-1e-4));
+  const V half = vsqrt<S>(vmax(half2 * S(1.0002) + S(1e-4), S(0))) + S(1e-2);
+  const V u = mx - (B / A) * dy - S(tf.x0);  // the chord's centre, in columns of the tile
+  // Block column q's pixel centres span [4 q + 0.5, 4 q + 3.5]: it meets [u - half, u + half] iff
+  // ceil((u - half - 3.5) / 4) <= q <= floor((u + half - 0.5) / 4). Clamped to the columns 0..3 (and one beyond),
+  // and offset by 8 so that truncation is floor.
+  const V lo = vmin(vmax((u - half - S(3.5)) * S(0.25), S(0)), S(4));
+  const V hi = vmin(vmax((u + half - S(0.5)) * S(0.25), S(-1)), S(3));
+  const I first = E(8) - vtrunc<S>(S(8) - lo), last = vtrunc<S>(hi + S(8)) - E(8);
+  const I columns = (I{} + E(0xF)) << first & (I{} + E(0xF)) >> (E(3) - last);  // bits first .. last
+  return or_lanes((columns & rows) << tf.row_shift);
 }
 
 // Lane sums of 16 vectors at once: out[i] = sum of the lanes of v[i]. Four rounds of pairwise shuffles and
