@@ -204,11 +204,22 @@ def _fit(backend: str, steps: int = 25) -> list[float]:
     return losses
 
 
-@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="builds for generic x86-64")
-def test_portable_build_matches_native() -> None:
-    """The kernel built for generic x86-64 (SSE2: 16 lanes as 4 registers) gives the native build's outputs and
-    gradients: the native build covers AVX-512 (one register per 4x4 block) or AVX2 (two), this the narrowest path."""
-    portable = _cpu._build("rasterize.cpp", ["-march=x86-64"])
+def _cpu_flags() -> set[str]:
+    try:
+        return {f for line in open("/proc/cpuinfo") if line.startswith("flags") for f in line.split()}
+    except OSError:
+        return set()
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="builds for x86-64")
+@pytest.mark.parametrize("march", ["x86-64", "haswell"])
+def test_portable_build_matches_native(march: str) -> None:
+    """The kernel built for generic x86-64 (SSE2: 16 lanes as 4 registers) or for AVX2 (haswell: two registers)
+    gives the native build's outputs and gradients: on an AVX-512 machine the native build is one register per 4x4
+    block, so each vector path is checked against another."""
+    if march == "haswell" and not {"avx2", "fma", "bmi2"} <= _cpu_flags():
+        pytest.skip("this CPU cannot run an AVX2 build")
+    portable = _cpu._build("rasterize.cpp", [f"-march={march}"])
     native = _cpu.extension()
     p, cam = random_scene(300, 5, torch.float32, sh_degree=3, channels=6, width=70, height=50)
     args = (p["means"], p["quats"], p["scales"], p["opacities"], p["colors"], p["channels"], torch.zeros(3),
