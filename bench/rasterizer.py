@@ -10,8 +10,11 @@ scene (log-normal scales with one flat axis, so a few pixels to a few tens of pi
 spread over (0, 1) with many nearly opaque), SH degree 3 colours; the 640x480 view is the same view at twice
 the focal length. "C" counts blended channels: 3 = RGB only, 12 = RGB + 9 extra; depth, normal and plane
 distance are always rendered on top. The backward gets a fixed random upstream gradient on every output, so
-every gradient path runs, and no loss is timed. Times are medians over --runs after --warmup runs; the
-machine is shared, so they are noisy.
+every gradient path runs, and no loss is timed. Times are medians over --runs after --warmup runs. The
+machine's speed drifts by 20% and more from one minute to the next, so the cpu cases are timed in --rounds
+rounds: each round times every case in turn, back to back calls of it (its inputs stay in the caches, as
+they do in training, where the optimiser has just written them), after one warm-up call. Every row's median
+then spans the same minutes, so the rows compare with each other. The torch reference runs after them.
 "fwd+bwd CPU ms" is the process CPU time of one forward+backward (all threads together): less sensitive to
 other processes than wall time, but still inflated when they share the cores (hyper-threads, caches).
 The torch reference is slow: by default it is timed only at N <= --torch-max-n and 320x240.
@@ -25,6 +28,7 @@ import os
 import statistics
 import sys
 import time
+from collections.abc import Callable
 
 # Before torch loads OpenMP: idle OpenMP threads must sleep, not spin. On this shared 2-core machine spinning
 # threads took the core the rasterizer's second thread needed (2 threads ran ~4x slower than 1).
@@ -95,7 +99,8 @@ def kernel_call(n: int, width: int, height: int, channels: int, layout: str = "i
     return inputs, upstream
 
 
-def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, runs: int, warmup: int) -> dict:
+def prepare_case(backend: str, scene: dict, camera: RenderCamera, channels: int) -> tuple[Callable, Callable]:
+    """A forward (no grad) and a forward+backward of one case, each returning its wall time in ms."""
     params = {k: v.clone().requires_grad_() for k, v in scene.items()}
     extra = params["channels"][:, : channels - 3] if channels > 3 else None
 
@@ -112,31 +117,38 @@ def time_case(backend: str, scene: dict, camera: RenderCamera, channels: int, ru
     # gradient path runs and the time is the rasterizer's alone, not a loss's.
     upstream = {k: torch.randn(getattr(out, k).shape, generator=g) for k in names}
 
-    fwd, fwdbwd, cpu = [], [], []
-    for i in range(warmup + runs):
+    def time_forward() -> float:
         with torch.no_grad():
             t0 = time.perf_counter()
             forward()
-            t1 = time.perf_counter()
+            return (time.perf_counter() - t0) * 1e3
+
+    def time_forward_backward() -> tuple[float, float]:
         for p in params.values():
             p.grad = None
-        t2, c2 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), time.process_time()
         o = forward()
         torch.autograd.backward([getattr(o, k) for k in names], [upstream[k] for k in names])
-        t3, c3 = time.perf_counter(), time.process_time()
-        if i >= warmup:
-            fwd.append((t1 - t0) * 1e3)
-            fwdbwd.append((t3 - t2) * 1e3)
-            cpu.append((c3 - c2) * 1e3)
-    return dict(
-        backend=backend,
-        n=int(scene["means"].shape[0]),
-        width=camera.width,
-        height=camera.height,
-        channels=channels,
-        forward_ms=round(statistics.median(fwd), 2),
-        forward_backward_ms=round(statistics.median(fwdbwd), 2),
-    ), round(statistics.median(cpu), 2)
+        return (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+    return time_forward, time_forward_backward
+
+
+def time_cases(
+    cases: list[tuple[Callable, Callable]], runs: int, warmup: int, rounds: int
+) -> list[tuple[float, float, float]]:
+    """Median forward, forward+backward and forward+backward CPU ms of each case over `runs` timed pairs of calls,
+    in `rounds` rounds over the cases; `warmup` untimed pairs before the first round, one before each later one."""
+    times: list[list[list[float]]] = [[[], [], []] for _ in cases]
+    for r in range(rounds):
+        per_round = runs // rounds + (r < runs % rounds)
+        for (fwd, fwdbwd), t in zip(cases, times):
+            for i in range((warmup if r == 0 else 1) + per_round):
+                f = fwd()
+                wall, cpu = fwdbwd()
+                if i >= (warmup if r == 0 else 1):
+                    t[0].append(f), t[1].append(wall), t[2].append(cpu)
+    return [tuple(round(statistics.median(v), 2) for v in t) for t in times]  # type: ignore[misc]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backends", nargs="+", default=["cpu", "torch"])
     ap.add_argument("--runs", type=int, default=11)
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3, help="rounds over the cpu cases (the runs split between them)")
     ap.add_argument("--torch-max-n", type=int, default=30_000, help="time the torch reference only up to this N")
     ap.add_argument("--torch-sizes", nargs="+", default=["320x240"], help="sizes at which the reference is timed")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
@@ -156,36 +169,39 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    rows = []
-    print(f"{cpu_description()}  threads={torch.get_num_threads()}  runs={args.runs} (median)  warmup={args.warmup}",
-          file=sys.stderr)  # fmt: skip
-    header = f"{'backend':8} {'N':>7} {'size':>8} {'C':>3} {'forward ms':>11} {'fwd+bwd ms':>11} {'fwd+bwd CPU ms':>15}"
-    print(header)
+    print(f"{cpu_description()}  threads={torch.get_num_threads()}  runs={args.runs} (median) in {args.rounds} rounds"
+          f"  warmup={args.warmup}", file=sys.stderr)  # fmt: skip
+    keys, cases, torch_keys = [], [], []
     for n in args.n:
         scene = make_scene(n)
         for size in args.size:
             w, h = (int(v) for v in size.split("x"))
-            cam = make_camera(w, h)
             for c in args.channels:
-                base = None
                 for be in args.backends:
-                    if be == "torch" and (n > args.torch_max_n or size not in args.torch_sizes):
-                        continue
-                    runs, warm = (3, 1) if be == "torch" else (args.runs, args.warmup)
-                    row, cpu_ms = time_case(be, scene, cam, c, runs, warm)
-                    rows.append(row)
+                    key = (be, n, w, h, c)
                     if be == "torch":
-                        base = row
-                    print(
-                        f"{be:8} {n:>7} {size:>8} {c:>3} {row['forward_ms']:>11.2f} {row['forward_backward_ms']:>11.2f}"
-                        f" {cpu_ms:>15.2f}",
-                        flush=True,
-                    )
-                if base is not None:
-                    for row in rows:
-                        if row["backend"] != "torch" and (row["n"], row["width"], row["channels"]) == (n, w, c):
-                            print(f"  {row['backend']} vs torch: forward x{base['forward_ms'] / row['forward_ms']:.0f}, "
-                                  f"fwd+bwd x{base['forward_backward_ms'] / row['forward_backward_ms']:.0f}")
+                        if n <= args.torch_max_n and size in args.torch_sizes:
+                            torch_keys.append(key)
+                        continue
+                    keys.append(key)
+                    cases.append(prepare_case(be, scene, make_camera(w, h), c))
+    results = dict(zip(keys, time_cases(cases, args.runs, args.warmup, max(1, min(args.rounds, args.runs)))))
+    del cases
+    for key in torch_keys:  # slow: a few runs each, after the others
+        _, n, w, h, c = key
+        results[key] = time_cases([prepare_case("torch", make_scene(n), make_camera(w, h), c)], 3, 1, 1)[0]
+
+    rows = []
+    print(f"{'backend':8} {'N':>7} {'size':>8} {'C':>3} {'forward ms':>11} {'fwd+bwd ms':>11} {'fwd+bwd CPU ms':>15}")
+    for key in sorted(results, key=lambda k: (k[1], k[2], k[4], k[0] == "torch")):
+        be, n, w, h, c = key
+        fwd, fwdbwd, cpu_ms = results[key]
+        rows.append(dict(backend=be, n=n, width=w, height=h, channels=c, forward_ms=fwd, forward_backward_ms=fwdbwd))
+        print(f"{be:8} {n:>7} {f'{w}x{h}':>8} {c:>3} {fwd:>11.2f} {fwdbwd:>11.2f} {cpu_ms:>15.2f}")
+        if be == "torch":
+            for other in (k for k in results if k[0] != "torch" and k[1:] == key[1:]):
+                f, fb, _ = results[other]
+                print(f"  {other[0]} vs torch: forward x{fwd / f:.0f}, fwd+bwd x{fwdbwd / fb:.0f}")
     if args.json:
         print(json.dumps(rows))
     return 0
