@@ -117,7 +117,8 @@ def available(source: str = "rasterize.cpp") -> bool:
 
 
 class _Rasterize(torch.autograd.Function):
-    """Forward and backward both in C++; the anchor input receives dL/d(means2d).
+    """Forward and backward both in C++; the anchor input receives the projected means (written by the kernel) and,
+    in backward, dL/d(means2d).
 
     Images come out planar (color [3, H, W], channels [C, H, W], normal [3, H, W]); `rasterize` permutes them to
     [H, W, C] views, so a loss that works channel-first (SSIM) reads them without a copy.
@@ -127,18 +128,20 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, means, quats, scales, opacities, colors, channels, anchor, background, camera, sh_degree):
         ext = extension()
         args = (camera.viewmat, camera.K, int(camera.width), int(camera.height), float(camera.near), float(camera.far))
-        problems, out = ext.forward(means, quats, scales, opacities, colors, channels, background, *args, sh_degree)
+        problems, out = ext.forward(
+            means, quats, scales, opacities, colors, channels, background, *args, sh_degree, anchor.detach()
+        )  # the projected means are written into the anchor
         check_values(problems)
-        color, chan, alpha, depth, normal, plane, means2d, radii, *state = out  # state: what the backward reads
+        color, chan, alpha, depth, normal, plane, _means2d, radii, *state = out  # state: what the backward reads
         ctx.save_for_backward(means, quats, scales, opacities, colors, channels, background, *state)
         ctx.args = args
         ctx.sh_degree = sh_degree
-        ctx.mark_non_differentiable(means2d, radii)
+        ctx.mark_non_differentiable(radii)
         ctx.set_materialize_grads(False)
-        return color, chan, alpha, depth, normal, plane, means2d, radii
+        return color, chan, alpha, depth, normal, plane, radii
 
     @staticmethod
-    def backward(ctx, g_color, g_chan, g_alpha, g_depth, g_normal, g_plane, _g_means2d, _g_radii):
+    def backward(ctx, g_color, g_chan, g_alpha, g_depth, g_normal, g_plane, _g_radii):
         means, quats, scales, opacities, colors, channels, background, *state = ctx.saved_tensors
         grads = [g_color, g_chan, g_alpha, g_depth, g_normal, g_plane]  # any strides: the kernel reads them
         dmeans, dquats, dscales, dopac, dcolors, dchan, dmeans2d = extension().backward(
@@ -165,13 +168,11 @@ def rasterize(
         channels = means.new_zeros(n, 0)
     tensors = [t.contiguous() for t in (means, quats, scales, opacities, colors, channels)]
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-    # A leaf that receives dL/d(means2d) in backward; it is filled with the projected means after the forward.
-    anchor = means.new_zeros(n, 2, requires_grad=needs_grad)
-    color, chan, alpha, depth, normal, plane, means2d, radii = _Rasterize.apply(
+    # A leaf that receives dL/d(means2d) in backward; the kernel writes the projected means into it.
+    anchor = means.new_empty(n, 2).requires_grad_(needs_grad)
+    color, chan, alpha, depth, normal, plane, radii = _Rasterize.apply(
         *tensors, anchor, background.detach().contiguous(), camera, -1 if sh_degree is None else sh_degree
     )
-    with torch.no_grad():
-        anchor.copy_(means2d)
     return RenderOutput(
         color=color.permute(1, 2, 0),
         channels=chan.permute(1, 2, 0) if given_channels else None,

@@ -1493,7 +1493,7 @@ class OutputBand {
 // Returns the ValueProblem bits and, when there are none, the images and the state the backward needs.
 template <typename S>
 std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, const Camera<S>& cam,
-                                                            torch::TensorOptions fopt) {
+                                                            torch::TensorOptions fopt, torch::Tensor means2d_t) {
   Timer timer;
   auto& ws = workspace<S>();
   const int64_t N = P.N;
@@ -1504,7 +1504,7 @@ std::pair<int64_t, std::vector<torch::Tensor>> forward_impl(const Params<S>& P, 
 
   auto geom_t = torch::empty({N, GEOM}, fopt);
   auto feats_t = torch::empty({N, F}, fopt);
-  auto means2d_t = torch::empty({N, 2}, fopt);
+  if (!means2d_t.defined()) means2d_t = torch::empty({N, 2}, fopt);
   auto radii_t = torch::empty({N}, iopt);
   S* geom = geom_t.data_ptr<S>();
   S* feats = feats_t.data_ptr<S>();
@@ -2204,18 +2204,26 @@ void check_inputs(const std::vector<torch::Tensor>& ts) {
 
 }  // namespace
 
+// means2d_out: [N, 2], where the projected means are written (and returned), or undefined: a new tensor. The
+// autograd function passes the leaf that receives dL/d(means2d), so that no copy (nor a fill of it, both
+// multi-threaded torch ops that wake torch's thread pool beside this kernel's) is needed.
 std::pair<int64_t, std::vector<torch::Tensor>> rasterize_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                              torch::Tensor opac, torch::Tensor colors, torch::Tensor channels,
                                              torch::Tensor background, torch::Tensor viewmat, torch::Tensor K,
                                              int64_t width, int64_t height, double near, double far,
-                                             int64_t sh_degree) {
+                                             int64_t sh_degree, torch::Tensor means2d_out) {
   check_inputs({means, quats, scales, opac, colors, channels, background});
+  if (means2d_out.defined()) {
+    check_inputs({means, means2d_out});
+    TORCH_CHECK(means2d_out.dim() == 2 && means2d_out.size(0) == means.size(0) && means2d_out.size(1) == 2,
+                "langsurf cpu rasterizer: means2d_out must be [N, 2]");
+  }
   std::lock_guard<std::mutex> lock(call_mutex);  // the workspace is shared
   std::pair<int64_t, std::vector<torch::Tensor>> out;
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_forward", [&] {
     auto P = make_params<scalar_t>(means, quats, scales, opac, colors, channels, background, sh_degree);
     Camera<scalar_t> cam(viewmat, K, width, height, near, far);
-    out = forward_impl<scalar_t>(P, cam, means.options());
+    out = forward_impl<scalar_t>(P, cam, means.options(), means2d_out);
   });
   return out;
 }
@@ -2246,6 +2254,13 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means, torch::Tensor
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &rasterize_forward, "Gaussian rasterizer forward (CPU)");
+  m.def("forward", &rasterize_forward, "Gaussian rasterizer forward (CPU), the projected means into the last argument");
+  m.def("forward",  // the same, the projected means in a new tensor
+        [](torch::Tensor means, torch::Tensor quats, torch::Tensor scales, torch::Tensor opac, torch::Tensor colors,
+           torch::Tensor channels, torch::Tensor background, torch::Tensor viewmat, torch::Tensor K, int64_t width,
+           int64_t height, double near, double far, int64_t sh_degree) {
+          return rasterize_forward(means, quats, scales, opac, colors, channels, background, viewmat, K, width, height,
+                                   near, far, sh_degree, torch::Tensor());
+        });
   m.def("backward", &rasterize_backward, "Gaussian rasterizer backward (CPU)");
 }
