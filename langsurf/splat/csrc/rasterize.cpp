@@ -651,8 +651,9 @@ struct Timer {
   }
 };
 
-// A small thread pool whose idle workers sleep on a condition variable. OpenMP's spinning barriers were
-// measured to waste the other core on this shared 2-core machine (2 threads ran 4x slower than 1 under load).
+// A small thread pool whose idle workers sleep on a condition variable after a spin of 50 us. OpenMP's spinning
+// barriers (far longer spins) were measured to waste the other core on this shared 2-core machine (2 threads ran
+// 4x slower than 1 under load).
 // A worker that has not started by the time the caller finished its part is not waited for (under load a
 // sleeping thread can take milliseconds to be scheduled): jobs therefore hand out work dynamically, so the
 // caller alone can do all of it, and they must not rely on every thread id running.
@@ -672,30 +673,49 @@ class ThreadPool {
     job_ = &fn;
     active_ = nt;
     open_ = true;
-    started_ = finished_ = 0;
-    ++generation_;
+    started_ = 0;
+    finished_.store(0);
+    generation_.fetch_add(1);
     lk.unlock();
     start_.notify_all();
     fn(0);
     lk.lock();
-    open_ = false;  // late workers skip this job
-    done_.wait(lk, [this] { return finished_ == started_; });
+    open_ = false;  // late workers skip this job; started_ is final now
+    const int started = started_;
+    lk.unlock();
+    spin_until([&] { return finished_.load(std::memory_order_acquire) == started; });
+    lk.lock();
+    done_.wait(lk, [&] { return finished_.load() == started; });
   }
 
  private:
+  // A worker that has just finished, and a caller whose part is done, spin this long before they sleep: the
+  // kernel's phases follow each other within microseconds, and a sleeping thread can take far longer to wake
+  // (after torch's own threads had run, the caller did 60% of a forward's tiles before the worker started).
+  static constexpr auto SPIN = std::chrono::microseconds(50);
+  template <typename Done>
+  static void spin_until(Done done) {
+    const auto t0 = std::chrono::steady_clock::now();
+    while (!done() && std::chrono::steady_clock::now() - t0 < SPIN) {
+#if defined(__x86_64__) || defined(__i386__)
+      __builtin_ia32_pause();
+#endif
+    }
+  }
   void worker(int id) {
     uint64_t seen = 0;
-    std::unique_lock<std::mutex> lk(m_);
     for (;;) {
-      start_.wait(lk, [&] { return generation_ != seen && id < active_; });
-      seen = generation_;
+      spin_until([&] { return generation_.load(std::memory_order_acquire) != seen; });
+      std::unique_lock<std::mutex> lk(m_);
+      start_.wait(lk, [&] { return generation_.load() != seen && id < active_; });
+      seen = generation_.load();
       if (!open_) continue;
       ++started_;
       const std::function<void(int)>* job = job_;
       lk.unlock();
       (*job)(id);
       lk.lock();
-      ++finished_;
+      finished_.fetch_add(1, std::memory_order_release);
       done_.notify_one();
     }
   }
@@ -703,8 +723,9 @@ class ThreadPool {
   std::mutex m_;
   std::condition_variable start_, done_;
   const std::function<void(int)>* job_ = nullptr;
-  uint64_t generation_ = 0;
-  int active_ = 0, started_ = 0, finished_ = 0;
+  std::atomic<uint64_t> generation_{0};
+  int active_ = 0, started_ = 0;
+  std::atomic<int> finished_{0};
   bool open_ = false;
 };
 
