@@ -7,11 +7,12 @@
 //                   SH colour, normal, plane distance, tile rectangle
 //   2. sort + bin   visible Gaussians by camera z (radix sort, stable: ties by index), then per-tile id lists
 //                   filled in depth order (parallel over runs of the sorted Gaussians, each with its cursors)
-//   3. rasterize    per 16x16 tile (parallel, dynamic), as 16 blocks of 4x4 pixels (TileFrame): the tile's
-//                   Gaussians copied into a contiguous array, and per-block lists of those whose alpha >= 1/255
-//                   ellipse meets a pixel of the block (blocks_hit); a block is one VF (one AVX-512 register, two
-//                   AVX2 ones, four SSE2 or NEON ones), composited branch-free, then its features blended in
-//                   registers; the tile's outputs are buffered and copied out a tile row at a time; images are
+//   3. rasterize    per 16x16 tile (parallel, dynamic; with 2 threads each takes one half of the image,
+//                   TwoEndedQueue), as 16 blocks of 4x4 pixels (TileFrame): the tile's Gaussians copied into a
+//                   contiguous array, and per-block lists of those whose alpha >= 1/255 ellipse meets a pixel of
+//                   the block (blocks_hit); a block is one VF (one AVX-512 register, two AVX2 ones, four SSE2 or
+//                   NEON ones), composited branch-free, then its features blended in registers; the outputs of a
+//                   run of tiles in a tile row are buffered and copied out row by row (OutputBand); images are
 //                   planar [channels, H, W]
 //   backward: the same tiles back to front (per Gaussian, the blocks it meets as the forward found them, kept per
 //   Gaussian-tile pair in 16 bits; its gradient sums in registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
@@ -50,7 +51,6 @@
 namespace {
 
 constexpr int TILE = 16;
-constexpr int TILE_PX = TILE * TILE;
 constexpr int GEOM = 8;  // per-Gaussian record: mx, my, conic A, B, C, opacity, ey (with margin), ey^2
 constexpr int GRAD_GEOM = 6;  // per-Gaussian screen-space gradient: mx, my, A, B, C, opacity
 constexpr double ALPHA_MIN = 1.0 / 255.0;
@@ -406,12 +406,11 @@ struct TileFrame {
   int bw[TILE], bh[TILE];  // per block: its columns and rows inside the image (0 if none)
   VF<S> centre_y;  // lane r: the pixel centre y of row r of the tile
   VF<S> rowv, lane_u, lane_v;  // lane l: l, l % 4 and l / 4
-  VM<S> lane_bit;  // lane l: 1 << l
   VM<S> row_shift;  // lane r: 4 (r / 4), where row r's bits go in a mask of blocks
 
   TileFrame() {
     for (int l = 0; l < TILE; ++l) {
-      rowv[l] = S(l), lane_u[l] = S(l % BLOCK), lane_v[l] = S(l / BLOCK), lane_bit[l] = 1 << l;
+      rowv[l] = S(l), lane_u[l] = S(l % BLOCK), lane_v[l] = S(l / BLOCK);
       row_shift[l] = BLOCK * (l / BLOCK);
     }
   }
@@ -429,11 +428,6 @@ struct TileFrame {
   // Offset of block b's top-left pixel in an [H, W] image.
   int64_t offset(int b, int W) const {
     return static_cast<int64_t>(y0 + BLOCK * (b / BLOCK)) * W + x0 + BLOCK * (b % BLOCK);
-  }
-  // Lane l set iff bit l is.
-  VM<S> mask_of_bits(uint32_t bits) const {
-    using I = Elem<VM<S>>;
-    return gt(lane_bit & static_cast<I>(bits), I(0));
   }
 };
 
