@@ -15,9 +15,9 @@
 //                   run of tiles in a tile row are buffered and copied out row by row (OutputBand); images are
 //                   planar [channels, H, W]
 //   backward: the same tiles back to front (per Gaussian, the blocks it meets as the forward found them, kept per
-//   Gaussian-tile pair in 16 bits; its gradient sums in registers), the upstream gradients read with their strides, per-thread gradient buffers (no atomics), then per
-//   Gaussian (16 per step) the backward of the projection, SH and geometry down to means, quats, scales,
-//   opacities, colours.
+//   Gaussian-tile pair in 16 bits; its gradient sums in registers), the upstream gradients read with their
+//   strides, per-thread gradient buffers (no atomics), then per Gaussian (16 per step) the backward of the
+//   projection, SH and geometry down to means, quats, scales, opacities, colours.
 // Parallel phases run on a small sleeping thread pool (ThreadPool), not OpenMP.
 // Memory is O(pixels + Gaussians + Gaussian-tile pairs x 6 bytes), plus per thread O(one tile's Gaussians).
 // Templated on float and double; the double path exists for gradcheck and exact comparisons in tests.
@@ -861,11 +861,10 @@ inline T per_lane(T x, Fn fn) {
 }
 template <typename T>
 inline T sqrt_(T x) {
-#if defined(__AVX__) && !defined(__AVX512F__)
   if constexpr (std::is_same_v<T, VF<float>>)
-    return by_register<T>([](auto y) { return decltype(y)(_mm256_sqrt_ps(__m256(y))); }, x);
-#endif
-  return per_lane(x, [](auto v) { return std::sqrt(v); });
+    return vsqrt<float>(x);
+  else
+    return std::sqrt(x);
 }
 template <typename T>
 inline T ceil_(T x) {
@@ -1233,7 +1232,7 @@ inline int floor_div_clamped(S v, int lo, int hi) {
 }
 
 // One 4x4 block (a VF or VM of 4-byte or 8-byte lanes) into a [.., W] array of E from its top-left pixel (the
-// forward's tile buffers, whole blocks). 4-byte lanes go through 128-bit pieces of the registers where AVX has
+// forward's OutputBand, whole blocks). 4-byte lanes go through 128-bit pieces of the registers where AVX has
 // them: reading lanes back from a vector just stored to memory stalls on every read.
 template <typename E, typename Vec>
 inline void store_block(E* dst, int64_t W, const Vec& v) {
