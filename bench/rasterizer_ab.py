@@ -29,7 +29,7 @@ import torch
 from rasterizer import kernel_call
 
 from langsurf.runtime import keep_freed_memory
-from langsurf.splat._cpu import _BASE_FLAGS, _cache_dir, _native_flags
+from langsurf.splat.kernels import _cache_dir, _native_flags, cflags
 
 KERNEL = "langsurf/splat/csrc/rasterize.cpp"
 
@@ -55,7 +55,7 @@ def build(text: str):
     return cpp_extension.load(
         name=f"langsurf_raster_ab_{key}",
         sources=[str(src)],
-        extra_cflags=_BASE_FLAGS + _native_flags(),
+        extra_cflags=cflags("rasterize.cpp", _native_flags()),  # a revision older than the -D constants ignores them
         extra_ldflags=["-pthread"],
         build_directory=str(folder),
     )

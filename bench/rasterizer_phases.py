@@ -34,11 +34,11 @@ def worker(n: int, size: str, channels: int, calls: int, threads: int) -> None:
     import torch
 
     from langsurf.runtime import keep_freed_memory
-    from langsurf.splat import _cpu
+    from langsurf.splat import kernels
 
     keep_freed_memory()
     torch.set_num_threads(threads)
-    kernel = _cpu.extension()
+    kernel = kernels.extension("rasterize.cpp")
     inputs, upstream = kernel_call(n, *map(int, size.split("x")), channels)
     for _ in range(calls):
         t0 = time.perf_counter()

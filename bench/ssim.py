@@ -26,7 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from langsurf.splat import _cpu, losses  # noqa: E402
+from langsurf.splat import kernels, losses  # noqa: E402
 
 IMPLS = {"torch": losses._ssim_torch, "fused": losses._ssim_cpu}
 
@@ -81,7 +81,7 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     impls = args.impls.split(",")
-    if "fused" in impls and not _cpu.available("ssim.cpp"):
+    if "fused" in impls and not kernels.available("ssim.cpp"):
         sys.exit("the fused cpu SSIM could not be built here")
     losses._FUSED_THREADS = args.fused_threads
     rows = []

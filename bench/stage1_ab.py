@@ -42,7 +42,6 @@ def main() -> int:
     args = ap.parse_args()
     keep_freed_memory()  # as the langsurf command does
     kernels = [build(source_text(args.a)), build(source_text(args.b))]
-    original = _cpu.extension  # the other kernels (SSIM) stay as they are
     scene = scene_format.read(args.scene)
     views, _ = load_views(args.scene, scene, 1)
     train, _ = split_views(views, "every8")
@@ -54,7 +53,7 @@ def main() -> int:
     for it in range(args.iterations + 2):
         v = train[it % len(train)]
         for k in (0, 1):
-            _cpu.extension = lambda source="rasterize.cpp", m=kernels[k]: m if source == "rasterize.cpp" else original(source)
+            _cpu.extension = lambda source, m=kernels[k]: m  # _cpu asks only for rasterize.cpp
             t0 = time.perf_counter()
             out = render_view(models[k], v.camera, 3, torch.zeros(3), "cpu")
             loss, _ = losses.photometric_loss(out.color, v.image, models[k].scales, scene.scale, cfg)

@@ -7,10 +7,10 @@ import platform
 import pytest
 import torch
 
-from langsurf.splat import _cpu
+from langsurf.splat import kernels
 from langsurf.splat.rasterize import RenderCamera, RenderOutput, rasterize
 
-pytestmark = pytest.mark.skipif(not _cpu.available(), reason="the cpu rasterizer could not be built here")
+pytestmark = pytest.mark.skipif(not kernels.available("rasterize.cpp"), reason="the cpu rasterizer could not be built here")
 
 OUTPUTS = ("color", "channels", "alpha", "depth", "normal", "plane_distance")
 PARAMS = ("means", "quats", "scales", "opacities", "colors", "channels")
@@ -219,8 +219,8 @@ def test_portable_build_matches_native(march: str) -> None:
     block, so each vector path is checked against another."""
     if march == "haswell" and not {"avx2", "fma", "bmi2"} <= _cpu_flags():
         pytest.skip("this CPU cannot run an AVX2 build")
-    portable = _cpu._build("rasterize.cpp", [f"-march={march}"])
-    native = _cpu.extension()
+    portable = kernels._build("rasterize.cpp", [f"-march={march}"])
+    native = kernels.extension("rasterize.cpp")
     p, cam = random_scene(300, 5, torch.float32, sh_degree=3, channels=6, width=70, height=50)
     args = (p["means"], p["quats"], p["scales"], p["opacities"], p["colors"], p["channels"], torch.zeros(3),
             cam.viewmat, cam.K, cam.width, cam.height, float(cam.near), float(cam.far), 3)  # fmt: skip

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from langsurf.errors import LangsurfError
-from langsurf.splat import _cpu
+from langsurf.splat import kernels
 from langsurf.splat.rasterize import RenderCamera, rasterize
 from langsurf.splat.sh import C0, C1, rgb_to_sh
 
 F = 100.0  # focal length in px
 W = H = 32
-BACKENDS = ["torch"] + (["cpu"] if _cpu.available() else [])
+BACKENDS = ["torch"] + (["cpu"] if kernels.available("rasterize.cpp") else [])
 
 
 def camera(viewmat: torch.Tensor | None = None, cx: float = 16.0, cy: float = 16.0) -> RenderCamera:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from langsurf.splat import _cpu, losses
+from langsurf.splat import kernels, losses
 
-pytestmark = pytest.mark.skipif(not _cpu.available("ssim.cpp"), reason="the fused cpu SSIM could not be built here")
+pytestmark = pytest.mark.skipif(not kernels.available("ssim.cpp"), reason="the fused cpu SSIM could not be built here")
 
 
 def images(h: int, w: int, c: int, seed: int, dtype=torch.float32, planar=False) -> tuple[torch.Tensor, torch.Tensor]:

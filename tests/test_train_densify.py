@@ -127,13 +127,13 @@ def test_opacity_reset() -> None:
 
 
 def test_oriented_init_puts_the_short_axis_on_the_surface_normal() -> None:
-    from langsurf.splat.densify import _quat_to_rotmat
+    from langsurf.splat.gaussians import quat_to_rotmat
 
     rng = torch.Generator().manual_seed(0)
     pts = torch.rand(200, 3, generator=rng)
     pts[:, 2] = 0.3  # a horizontal plane: normal ±z
     g = init_from_points(pts.numpy(), (pts * 255).byte().numpy(), sh_degree=0, orient=True)
     short = torch.argmin(g.params["log_scales"], dim=1)
-    axes = _quat_to_rotmat(g.quats)  # [N, 3, 3], columns = local axes
+    axes = quat_to_rotmat(g.quats)  # [N, 3, 3], columns = local axes
     normal = axes[torch.arange(len(g)), :, short]
     assert bool((normal[:, 2].abs() > 0.99).all())

@@ -21,7 +21,9 @@ import torch
 from torch import Tensor
 
 from langsurf.splat import _torch_impl
-from langsurf.splat.rasterize import RenderCamera, RenderOutput
+from langsurf.splat.constants import EPS2D, TILE
+from langsurf.splat.contract import RenderCamera, RenderOutput
+from langsurf.splat.gaussians import quat_to_rotmat
 from langsurf.splat.sh import sh_to_color
 
 
@@ -52,7 +54,7 @@ def rasterize(
     else:
         rgb = sh_to_color(sh_degree, colors, means, -R.T @ t)
     means_c = means @ R.T + t
-    normals, plane = _torch_impl.surface_normals(means_c, _torch_impl.quat_to_rotmat(quats), scales, R)
+    normals, plane = _torch_impl.surface_normals(means_c, quat_to_rotmat(quats), scales, R)
     n_ch = 0 if channels is None else channels.shape[1]
     parts = [rgb] + ([channels] if channels is not None else []) + [means_c[:, 2:3], normals, plane[:, None]]
     feats = torch.cat(parts, -1)  # [N, F]
@@ -60,8 +62,8 @@ def rasterize(
     bg[0, :3] = background
     img, alphas, meta = gsplat.rasterization(
         means, quats, scales, opacities, feats, viewmat[None], K[None], int(camera.width), int(camera.height),
-        near_plane=float(camera.near), far_plane=float(camera.far), eps2d=0.3, sh_degree=None, packed=False,
-        tile_size=16, backgrounds=bg, render_mode="RGB", rasterize_mode="classic",
+        near_plane=float(camera.near), far_plane=float(camera.far), eps2d=EPS2D, sh_degree=None, packed=False,
+        tile_size=TILE, backgrounds=bg, render_mode="RGB", rasterize_mode="classic",
     )  # fmt: skip
     img = img[0]  # [H, W, F]
     projected = meta["means2d"]  # [1, N, 2]

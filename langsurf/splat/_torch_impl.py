@@ -14,14 +14,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from langsurf.splat.rasterize import RenderCamera, RenderOutput
+from langsurf.splat.constants import ALPHA_MAX, ALPHA_MIN, CLIP_MARGIN, EPS2D, T_MIN, TILE
+from langsurf.splat.contract import RenderCamera, RenderOutput
+from langsurf.splat.gaussians import quat_to_rotmat
 from langsurf.splat.sh import sh_to_color
-
-TILE = 16
-ALPHA_MIN = 1.0 / 255.0
-ALPHA_MAX = 0.99
-T_MIN = 1e-4
-DILATION = 0.3  # px², 3DGS's low-pass filter
 
 
 @dataclass
@@ -35,19 +31,6 @@ class Projected:
     extents: Tensor  # [N, 2] half-size in px of the box holding alpha >= 1/255 (no grad)
     normals: Tensor  # [N, 3] camera space, facing the camera
     plane_distances: Tensor  # [N]
-
-
-def quat_to_rotmat(quats: Tensor) -> Tensor:
-    """[N, 4] wxyz (any norm) -> [N, 3, 3] rotation matrices."""
-    w, x, y, z = (quats / quats.norm(dim=-1, keepdim=True)).unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(-1, 3, 3)  # fmt: skip
 
 
 def project(
@@ -69,18 +52,18 @@ def project(
     rot = quat_to_rotmat(quats)
     M = R @ rot * scales[:, None, :]  # camera-space R S
     cov_c = M @ M.transpose(1, 2)
-    lim_x_pos = (width - cx) / fx + 0.3 * (0.5 * width / fx)
-    lim_x_neg = cx / fx + 0.3 * (0.5 * width / fx)
-    lim_y_pos = (height - cy) / fy + 0.3 * (0.5 * height / fy)
-    lim_y_neg = cy / fy + 0.3 * (0.5 * height / fy)
+    lim_x_pos = (width - cx) / fx + CLIP_MARGIN * (0.5 * width / fx)
+    lim_x_neg = cx / fx + CLIP_MARGIN * (0.5 * width / fx)
+    lim_y_pos = (height - cy) / fy + CLIP_MARGIN * (0.5 * height / fy)
+    lim_y_neg = cy / fy + CLIP_MARGIN * (0.5 * height / fy)
     tx = z * torch.clamp(x / z, min=-lim_x_neg, max=lim_x_pos)
     ty = z * torch.clamp(y / z, min=-lim_y_neg, max=lim_y_pos)
     zeros = torch.zeros_like(z)
     J = torch.stack([fx / z, zeros, -fx * tx / (z * z), zeros, fy / z, -fy * ty / (z * z)], -1).reshape(-1, 2, 3)
     cov2d = J @ cov_c @ J.transpose(1, 2)
-    a = cov2d[:, 0, 0] + DILATION
+    a = cov2d[:, 0, 0] + EPS2D
     b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + DILATION
+    c = cov2d[:, 1, 1] + EPS2D
     det = a * c - b * b
     valid = valid & (det > 0)
     det = torch.where(valid, det, torch.ones_like(det))

@@ -17,8 +17,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
+from langsurf.splat.gaussians import quat_to_rotmat
+
 if TYPE_CHECKING:
-    from langsurf.splat.rasterize import RenderOutput
+    from langsurf.splat.contract import RenderOutput
 
 
 @dataclass
@@ -179,7 +181,7 @@ def split(params: nn.ParameterDict, optimizer: torch.optim.Optimizer, mask: Tens
     idx = torch.nonzero(mask).squeeze(1)
     keep = ~mask
     scales = torch.exp(params["log_scales"].detach()[idx])  # [S, 3]
-    rot = _quat_to_rotmat(nn.functional.normalize(params["quats"].detach()[idx], dim=-1))  # [S, 3, 3]
+    rot = quat_to_rotmat(params["quats"].detach()[idx])  # [S, 3, 3]
     offsets = torch.einsum("sij,ksj->ksi", rot, torch.randn(2, len(idx), 3) * scales)  # [2, S, 3]
 
     def new_param(name: str, p: Tensor) -> Tensor:
@@ -203,16 +205,3 @@ def remove(params: nn.ParameterDict, optimizer: torch.optim.Optimizer, mask: Ten
     """Delete the Gaussians selected by `mask` [N] bool."""
     keep = ~mask
     update_parameters(params, optimizer, lambda name, p: p[keep], lambda name, key, v: v[keep])
-
-
-def _quat_to_rotmat(q: Tensor) -> Tensor:
-    """[S, 4] normalised wxyz -> [S, 3, 3]."""
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(-1, 3, 3)

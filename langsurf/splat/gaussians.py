@@ -13,27 +13,31 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 from torch import Tensor, nn
+
+from langsurf.errors import LangsurfError
+from langsurf.splat.sh import rgb_to_sh
 
 # Order matters only for printing; every consumer looks parameters up by name.
 PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest", "lang", "ins")
 FEATURE_NAMES = ("lang", "ins")
-SH_C0 = 0.28209479177387814  # Y_0^0, so that colour = SH_C0 * sh_dc + 0.5
 
 
 def num_sh_bases(degree: int) -> int:
     return (degree + 1) ** 2
 
 
-def rgb_to_sh(rgb: Tensor) -> Tensor:
-    """RGB in [0, 1] -> DC coefficient (the inverse of 3DGS's colour = 0.5 + SH_C0 * dc)."""
-    return (rgb - 0.5) / SH_C0
-
-
-def sh_to_rgb(dc: Tensor) -> Tensor:
-    return dc * SH_C0 + 0.5
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """[N, 4] wxyz (any non-zero norm) -> [N, 3, 3] rotation matrices; column k is the Gaussian's local axis k."""
+    w, x, y, z = (quats / quats.norm(dim=-1, keepdim=True)).unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(-1, 3, 3)  # fmt: skip
 
 
 @dataclass
@@ -88,7 +92,10 @@ class Gaussians:
     def from_tensors(tensors: dict[str, Tensor], sh_degree: int) -> "Gaussians":
         unknown = set(tensors) - set(PARAM_NAMES)
         if unknown:
-            raise ValueError(f"unknown Gaussian parameters {sorted(unknown)}")
+            raise LangsurfError(
+                f"unknown Gaussian parameters {sorted(unknown)}: expected some of {', '.join(PARAM_NAMES)}; "
+                "was the file written by another tool or version?"
+            )
         params = nn.ParameterDict({name: nn.Parameter(tensors[name].detach().float().clone()) for name in PARAM_NAMES if name in tensors})
         return Gaussians(params, sh_degree)
 
@@ -111,12 +118,15 @@ def init_from_points(
     shortest axis, then flattens along the local surface normal rather than along the same world axis for all.
     With no points, `random_points` uniform points in `bounds` (lo [3], hi [3]) with random colours.
     """
+    from scipy.spatial import cKDTree  # scipy only here: the rasterizer backends import this module
+    from scipy.spatial.transform import Rotation
+
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     rgb = np.asarray(rgb).reshape(-1, 3)
     colours = rgb.astype(np.float64) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
     if len(xyz) == 0:
         if bounds is None:
-            raise ValueError("no points and no bounds to draw random points in")
+            raise LangsurfError("no points to initialise the Gaussians from and no bounds to draw random points in: pass bounds")
         rng = np.random.default_rng(seed)
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
         xyz = lo + rng.random((random_points, 3)) * (hi - lo)

@@ -13,6 +13,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from langsurf.splat import kernels
+from langsurf.splat.constants import SSIM_C1, SSIM_C2
+
 
 @dataclass
 class PhotometricLossConfig:
@@ -66,7 +69,7 @@ def _ssim_torch(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1
     moments = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), _gaussian_kernel(window, sigma, x))
     mu_x, mu_y, exx, eyy, exy = moments.split(c, dim=1)
     sxx, syy, sxy = exx - mu_x**2, eyy - mu_y**2, exy - mu_x * mu_y
-    c1, c2 = 0.01**2, 0.03**2
+    c1, c2 = SSIM_C1, SSIM_C2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
     return s.mean()
 
@@ -79,9 +82,7 @@ def _fused_applies(pred: Tensor, target: Tensor, window: int) -> bool:
         return False
     if torch.is_grad_enabled() and target.requires_grad:
         return False
-    from langsurf.splat import _cpu
-
-    return _cpu.available("ssim.cpp")
+    return kernels.available("ssim.cpp")
 
 
 def _kernel_layout(img: Tensor, planar: bool) -> tuple[Tensor, int]:
@@ -98,13 +99,11 @@ class _FusedSSIM(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, pred: Tensor, target: Tensor, taps: Tensor) -> Tensor:
-        from langsurf.splat import _cpu
-
         # The rasterizer hands out planar images as [H, W, C] views: read them in place, and target likewise.
         planar = pred.shape[-1] > 1 and not pred.is_contiguous() and pred.permute(2, 0, 1).is_contiguous()
         x, step = _kernel_layout(pred, planar)
         y, _ = _kernel_layout(target, planar)
-        mean, partials = _cpu.extension("ssim.cpp").forward(x, y, taps, step, ctx.needs_input_grad[0], _FUSED_THREADS)
+        mean, partials = kernels.extension("ssim.cpp").forward(x, y, taps, step, ctx.needs_input_grad[0], _FUSED_THREADS)
         ctx.save_for_backward(x, y, partials, taps)
         ctx.layout = (step, planar, pred.shape)
         return mean
@@ -112,11 +111,9 @@ class _FusedSSIM(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
-        from langsurf.splat import _cpu
-
         x, y, partials, taps = ctx.saved_tensors
         step, planar, shape = ctx.layout
-        dx = _cpu.extension("ssim.cpp").backward(float(grad), x, y, partials, taps, step, _FUSED_THREADS)
+        dx = kernels.extension("ssim.cpp").backward(float(grad), x, y, partials, taps, step, _FUSED_THREADS)
         return (dx.permute(1, 2, 0) if planar else dx.view(shape)), None, None
 
 

@@ -25,11 +25,6 @@ C3 = (
 )
 
 
-def num_coeffs(degree: int) -> int:
-    """Number of SH coefficients per colour channel for a degree: (degree + 1)^2."""
-    return (degree + 1) ** 2
-
-
 def eval_sh(degree: int, coeffs: Tensor, dirs: Tensor) -> Tensor:
     """Raw SH value (without the +0.5 offset) per Gaussian and colour channel.
 

@@ -48,16 +48,23 @@
 #include <type_traits>
 #include <vector>
 
+#if !defined(LANGSURF_TILE) || !defined(LANGSURF_ALPHA_MIN) || !defined(LANGSURF_ALPHA_MAX) || \
+    !defined(LANGSURF_T_MIN) || !defined(LANGSURF_EPS2D) || !defined(LANGSURF_CLIP_MARGIN)
+#error "build through langsurf/splat/kernels.py: it passes the constants of langsurf/splat/constants.py"
+#endif
+
 namespace {
 
-constexpr int TILE = 16;
+// Shared with the Python code, defined once in langsurf/splat/constants.py.
+constexpr int TILE = LANGSURF_TILE;
+constexpr double ALPHA_MIN = LANGSURF_ALPHA_MIN;
+constexpr double ALPHA_MAX = LANGSURF_ALPHA_MAX;
+constexpr double T_MIN = LANGSURF_T_MIN;
+constexpr double DILATION = LANGSURF_EPS2D;
+constexpr double CLIP_MARGIN = LANGSURF_CLIP_MARGIN;
 constexpr int GEOM = 8;  // per-Gaussian record: mx, my, conic A, B, C, opacity, ey (with margin), ey^2
 constexpr int GRAD_GEOM = 6;  // per-Gaussian screen-space gradient: mx, my, A, B, C, opacity
-constexpr double ALPHA_MIN = 1.0 / 255.0;
-constexpr double ALPHA_MAX = 0.99;
-constexpr double T_MIN = 1e-4;
 constexpr double P_FLOOR = 1e-20;  // far below T_MIN, far above the denormals
-constexpr double DILATION = 0.3;
 constexpr double LOG2E = 1.4426950408889634;
 // Floor of the exponent in base 2 (e^-30): alpha below it is < 1/255 anyway, and clamping avoids denormals.
 constexpr double EXP2_FLOOR = -30.0 * LOG2E;
@@ -798,10 +805,10 @@ struct Camera {
     far = static_cast<S>(far_);
     tiles_x = (W + TILE - 1) / TILE;
     tiles_y = (H + TILE - 1) / TILE;
-    lim_x_pos = (S(W) - cx) / fx + S(0.3) * (S(0.5) * S(W) / fx);
-    lim_x_neg = cx / fx + S(0.3) * (S(0.5) * S(W) / fx);
-    lim_y_pos = (S(H) - cy) / fy + S(0.3) * (S(0.5) * S(H) / fy);
-    lim_y_neg = cy / fy + S(0.3) * (S(0.5) * S(H) / fy);
+    lim_x_pos = (S(W) - cx) / fx + S(CLIP_MARGIN) * (S(0.5) * S(W) / fx);
+    lim_x_neg = cx / fx + S(CLIP_MARGIN) * (S(0.5) * S(W) / fx);
+    lim_y_pos = (S(H) - cy) / fy + S(CLIP_MARGIN) * (S(0.5) * S(H) / fy);
+    lim_y_neg = cy / fy + S(CLIP_MARGIN) * (S(0.5) * S(H) / fy);
   }
 };
 

@@ -23,10 +23,14 @@
 #include <thread>
 #include <vector>
 
+#if !defined(LANGSURF_SSIM_C1) || !defined(LANGSURF_SSIM_C2)
+#error "build through langsurf/splat/kernels.py: it passes the constants of langsurf/splat/constants.py"
+#endif
+
 namespace {
 
-constexpr double C1 = 0.01 * 0.01;
-constexpr double C2 = 0.03 * 0.03;
+constexpr double C1 = LANGSURF_SSIM_C1;  // langsurf/splat/constants.py
+constexpr double C2 = LANGSURF_SSIM_C2;
 constexpr int64_t BAND = 8;  // output rows per work item
 
 struct Shape {
