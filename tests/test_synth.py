@@ -306,7 +306,7 @@ def test_cli_summary_json_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFi
     assert stderr == ""  # --quiet
     code, _, stderr = _cli(capsys, monkeypatch, str(out), "--views", "2")
     assert code == 2
-    assert stderr.strip() == f"error: {out}: folder is not empty; choose another output folder or pass --force to replace it"
+    assert stderr.strip() == f"error: {out}: already exists and is not empty; choose another output folder or pass --force to replace it"
     code, _, stderr = _cli(capsys, monkeypatch, str(tmp_path / "bad"), "--views", "1")
     assert code == 2 and "--views 1" in stderr and len(stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()

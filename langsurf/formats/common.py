@@ -7,6 +7,7 @@ import datetime
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -36,6 +37,38 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+@contextlib.contextmanager
+def staged_folder(out: str | os.PathLike, force: bool = False) -> Iterator[Path]:
+    """Yield an empty temporary folder beside `out`; on success it replaces `out`, on failure it is removed.
+
+    The folder version of `atomic_path`. `out` must be absent or an empty folder, unless `force`: then what is
+    there (file or folder) is deleted once the new folder has taken its place.
+    """
+    target = Path(out).resolve()  # "." has no name to put a stage beside
+    if target.exists() and not force and (not target.is_dir() or any(target.iterdir())):
+        raise LangsurfError(f"{out}: already exists and is not empty; choose another output folder or pass --force to replace it")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    stage.chmod(0o777 & ~_umask())  # mkdtemp makes it private; the result should be an ordinary folder
+    try:
+        yield stage
+        replace_folder(stage, target)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+
+
+def replace_folder(src: Path, dst: Path) -> None:
+    """Rename the folder `src` onto `dst` (same file system), deleting the file or folder that was at `dst`."""
+    if not dst.exists():
+        os.replace(src, dst)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".old", dir=dst.parent))
+    os.replace(dst, old / dst.name)
+    os.replace(src, dst)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _umask() -> int:

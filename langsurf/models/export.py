@@ -35,7 +35,6 @@ import contextlib
 import io
 import json
 import logging
-import shutil
 import time
 import warnings
 from dataclasses import dataclass
@@ -48,6 +47,7 @@ from torch import nn
 
 from langsurf import __version__
 from langsurf.errors import LangsurfError
+from langsurf.formats.common import staged_folder
 from langsurf.models.onnx_session import CONFIG_VERSION
 from langsurf.progress import Progress, no_progress
 
@@ -210,27 +210,6 @@ def _to_onnx(module: nn.Module, args: tuple[torch.Tensor, ...], path: Path, inpu
         onnx_logger.setLevel(level)
 
 
-@contextlib.contextmanager
-def _staged_folder(out: Path, force: bool):
-    """A temporary folder beside `out`, renamed to `out` when the block succeeds (an old `out` with force)."""
-    if out.exists() and not force and (not out.is_dir() or any(out.iterdir())):
-        raise LangsurfError(f"{out}: already exists; choose another --out or pass --force to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = out.parent / f".{out.name}.partial"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir()
-    try:
-        yield stage
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    if out.is_dir():
-        shutil.rmtree(out)
-    elif out.exists():
-        out.unlink()
-    stage.rename(out)
-
-
 def _write_config(folder: Path, config: dict[str, Any]) -> None:
     config = {"format_version": CONFIG_VERSION, **config, "langsurf_version": __version__}
     (folder / "config.json").write_text(json.dumps(config, indent=2) + "\n")
@@ -262,7 +241,7 @@ def write_clip_folder(
     grid = (image_size[0] // patch_size, image_size[1] // patch_size)
     bos, eos, pad = special_ids
     vision, text = MaskClipVision(clip, grid), ClipText(clip, eos)
-    with _staged_folder(out, force) as folder:
+    with staged_folder(out, force) as folder:
         progress("export clip", 0, 2)
         pixels = torch.randn(1, 3, *image_size)
         _to_onnx(vision, (pixels,), folder / "vision.onnx", ["pixel_values"], ["dense_features"])
@@ -297,7 +276,7 @@ def write_sam_folder(
 ) -> ExportResult:
     """Export a SAM model to `out` (encoder.onnx, decoder.onnx, config.json)."""
     start = time.perf_counter()
-    with _staged_folder(out, force) as folder:
+    with staged_folder(out, force) as folder:
         progress("export sam", 0, 2)
         pixels = torch.randn(1, 3, image_size, image_size)
         _to_onnx(encoder, (pixels,), folder / "encoder.onnx", ["pixel_values"], ["image_embeddings"])

@@ -37,7 +37,7 @@ import pycolmap
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
-from langsurf.formats.common import file_digest, read_json_attr
+from langsurf.formats.common import file_digest, read_json_attr, replace_folder
 from langsurf.formats.scene import Scene
 from langsurf.importers import ImportedScene, colmap_model, digest_files, is_image, strecha, transforms_json
 from langsurf.progress import Progress, no_progress
@@ -133,9 +133,9 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
         progress("write scene", 0, 1)
         scene = _scene(imported, data_dir, work, digest)
         scene.validate(str(scene_path))
-        _install(work / UNDISTORTED_DIR, data_dir / UNDISTORTED_DIR, work)
+        _install(work / UNDISTORTED_DIR, data_dir / UNDISTORTED_DIR)
         if source == "photos":
-            _install(work / "sparse", data_dir / SPARSE_DIR, work)
+            _install(work / "sparse", data_dir / SPARSE_DIR)
         scene_format.write(scene_path, scene, inputs=inputs, options=options)
         progress("write scene", 1, 1)
     return ColmapResult(
@@ -266,14 +266,12 @@ def _pycolmap_quiet() -> Iterator[None]:
         pycolmap.logging.minloglevel = level
 
 
-def _install(src: Path, dst: Path, work: Path) -> None:
+def _install(src: Path, dst: Path) -> None:
     """Move a finished folder from the workspace to DATA, replacing (and discarding) what was there."""
     if not src.exists():
         return
     dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.exists():
-        dst.rename(Path(tempfile.mkdtemp(prefix="old-", dir=work)) / dst.name)
-    src.rename(dst)
+    replace_folder(src, dst)
 
 
 def _extract_and_match(database: Path, image_dir: Path, names: list[str], camera_mode: pycolmap.CameraMode,

@@ -6,8 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +14,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from langsurf.errors import LangsurfError
+from langsurf.formats.common import staged_folder
 from langsurf.progress import Progress, no_progress
 from langsurf.synth.labels import view_labels
 from langsurf.synth.layout import LOOK_AT, ROOM_HALF, ROOM_HEIGHT, Instance, Layout, SynthConfig, make_layout
@@ -51,23 +49,9 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
     """
     start = time.perf_counter()
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise LangsurfError(f"{out}: exists and is not a folder; choose another output folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise LangsurfError(f"{out}: folder is not empty; choose another output folder or pass --force to replace it")
     layout = make_layout(config)
-    target = out.resolve()  # "." has no name to put beside it
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private; the result should be an ordinary folder
-    try:
+    with staged_folder(out, force) as tmp:
         result = _write_all(tmp, layout, progress)
-        _replace_dir(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dataclasses.replace(
         result,
         out_dir=out,
@@ -75,16 +59,6 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
         label_files=[out / p.relative_to(tmp) for p in result.label_files],
         seconds=time.perf_counter() - start,
     )
-
-
-def _replace_dir(src: Path, dst: Path) -> None:
-    if not dst.exists():
-        os.replace(src, dst)
-        return
-    old = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".old", dir=dst.parent))
-    os.replace(dst, old / "x")
-    os.replace(src, dst)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def view_names(n: int) -> list[str]:
