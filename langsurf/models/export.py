@@ -187,7 +187,10 @@ def _check(path: Path, module: nn.Module, args: tuple[torch.Tensor, ...], inputs
     ref = [ref] if isinstance(ref, torch.Tensor) else list(ref)
     error = max(float(abs(g - r.numpy()).max() / max(float(r.abs().max()), 1e-12)) for g, r in zip(got, ref))
     if error > 1e-3:
-        raise RuntimeError(f"{path.name}: ONNX Runtime differs from torch by {error:.2e} (relative) on the example input")
+        raise LangsurfError(
+            f"{path.name}: ONNX Runtime differs from torch by {error:.2e} (relative) on the example input, so the "
+            "export is wrong: try another torch or onnxruntime version, or report it"
+        )
     return error
 
 

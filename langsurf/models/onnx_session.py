@@ -97,4 +97,4 @@ def l2_normalize(x: np.ndarray, axis: int = 0) -> np.ndarray:
 def check_image(image: np.ndarray) -> None:
     """The images every backend takes: [H, W, 3] uint8 RGB."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"expected an [H, W, 3] uint8 RGB image, got {image.dtype} {image.shape}")
+        raise LangsurfError(f"an image must be [H, W, 3] uint8 RGB, got {image.dtype} {list(image.shape)}: convert it to 8-bit RGB")
