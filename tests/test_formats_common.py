@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from langsurf.errors import LangsurfError
-from langsurf.formats.common import atomic_path, open_h5
+from langsurf.formats.common import atomic_path, open_h5, staged_folder
 
 
 def test_atomic_path_keeps_old_file_when_writer_fails(tmp_path: Path) -> None:
@@ -60,3 +60,21 @@ def test_atomic_path_gives_the_umask_mode(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+
+
+def test_staged_folder_replaces_only_on_success(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    with pytest.raises(LangsurfError, match="already exists and is not empty.*--force"):
+        with staged_folder(out):
+            pass
+    with pytest.raises(RuntimeError):
+        with staged_folder(out, force=True) as stage:
+            (stage / "half.txt").write_text("half")
+            raise RuntimeError("crash")
+    assert sorted(tmp_path.iterdir()) == [out] and [p.name for p in out.iterdir()] == ["old.txt"]
+    with staged_folder(out, force=True) as stage:
+        assert stage.parent == tmp_path and not any(stage.iterdir())
+        (stage / "new.txt").write_text("new")
+    assert sorted(tmp_path.iterdir()) == [out] and [p.name for p in out.iterdir()] == ["new.txt"]
