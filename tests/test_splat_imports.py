@@ -1,4 +1,4 @@
-"""The shape of langsurf/splat: no import cycle, the backends below their dispatcher, one module building kernels.
+"""The shape of langsurf/splat: no import cycle, backends below their dispatcher, one module building the kernels.
 
 Imports are read from the source (top-level and inside functions alike), so a lazy import that closes a cycle
 counts as one.
@@ -80,3 +80,14 @@ def test_rasterize_still_exports_the_render_types() -> None:
     from langsurf.splat import contract, rasterize
 
     assert rasterize.RenderCamera is contract.RenderCamera and rasterize.RenderOutput is contract.RenderOutput
+
+
+def test_the_kernels_read_the_constants_they_are_given() -> None:
+    import re
+
+    from langsurf.splat.constants import KERNEL_CONSTANTS
+
+    for source, constants in KERNEL_CONSTANTS.items():
+        text = (SPLAT / "csrc" / source).read_text()
+        for name in constants:  # each one checked by the #error guard and read as a constexpr
+            assert re.search(rf"!defined\(LANGSURF_{name}\)", text) and re.search(rf"= LANGSURF_{name};", text), (source, name)
