@@ -8,7 +8,7 @@ One `vertex` element, binary little-endian float32 properties, in this order:
     opacity                logit of the opacity
     scale_0..2             log of the standard deviations
     rot_0..3               rotation quaternion w x y z (not necessarily normalised)
-    lang_0..2, ins_0..2    optional langsurf features (stages 2 and 3)
+    lang_0..C-1, ins_0..C-1  optional langsurf features (stages 2 and 3), any width C, read from the header
 Header comments carry `langsurf_format_version N` and `langsurf_provenance {json}`.
 
 The reader accepts any PLY with the graphdeco properties (binary either endianness or ascii, any scalar
@@ -47,7 +47,7 @@ class GaussianData:
     opacity_logits: np.ndarray  # [N]
     log_scales: np.ndarray  # [N, 3]
     quats: np.ndarray  # [N, 4] wxyz
-    features: dict[str, np.ndarray] = field(default_factory=dict)  # "lang"/"ins" -> [N, 3]
+    features: dict[str, np.ndarray] = field(default_factory=dict)  # "lang"/"ins" -> [N, C]
     provenance: dict[str, Any] = field(default_factory=dict)  # inputs, options, ... (JSON-serialisable)
 
     def __len__(self) -> int:
@@ -70,17 +70,26 @@ class GaussianData:
         if self.sh_rest.ndim != 3 or self.sh_rest.shape[0] != n or self.sh_rest.shape[2] != 3 or (self.sh_degree + 1) ** 2 != k:
             raise LangsurfError(f"{source}: SH coefficients of shape {self.sh_rest.shape} are not [N, (d+1)^2-1, 3]")
         for name, arr in self.features.items():
-            if name not in FEATURES or arr.shape != (n, 3):
-                raise LangsurfError(f"{source}: feature {name} of shape {arr.shape} is not one of {FEATURES} with shape [N, 3]")
+            if name not in FEATURES or arr.ndim != 2 or arr.shape[0] != n or arr.shape[1] < 1:
+                raise LangsurfError(f"{source}: feature {name} of shape {arr.shape} is not one of {FEATURES} with shape [N, C]")
 
 
-def _property_names(k_rest: int, features: list[str]) -> list[str]:
+def _property_names(k_rest: int, features: dict[str, int]) -> list[str]:
+    """The PLY property names for `k_rest` higher SH coefficients and {feature: width}."""
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     names += [f"f_rest_{i}" for i in range(3 * k_rest)]
     names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    for feat in features:
-        names += [f"{feat}_{i}" for i in range(3)]
+    for feat, width in features.items():
+        names += [f"{feat}_{i}" for i in range(width)]
     return names
+
+
+def _numbered(present: set[str], prefix: str) -> int:
+    """How many of prefix_0, prefix_1, ... are consecutively present."""
+    count = 0
+    while f"{prefix}_{count}" in present:
+        count += 1
+    return count
 
 
 def write(path: str | os.PathLike, data: GaussianData) -> None:
@@ -94,7 +103,7 @@ def write(path: str | os.PathLike, data: GaussianData) -> None:
         data.opacity_logits[:, None], data.log_scales, data.quats,
     ] + [data.features[f] for f in features]
     table = np.concatenate([np.asarray(c, dtype=np.float32).reshape(n, -1) for c in columns], axis=1)
-    names = _property_names(k_rest, features)
+    names = _property_names(k_rest, {f: data.features[f].shape[1] for f in features})
     header = ["ply", "format binary_little_endian 1.0", f"comment langsurf_format_version {FORMAT_VERSION}"]
     header.append("comment langsurf_provenance " + json.dumps(data.provenance, sort_keys=True, default=str))
     header.append(f"element vertex {n}")
@@ -204,10 +213,8 @@ def read(path: str | os.PathLike) -> GaussianData:
     if vertex_props is None:
         raise LangsurfError(f"{path}: PLY has no vertex element")
     present = {p for p, _ in vertex_props}
-    k_rest3 = 0
-    while f"f_rest_{k_rest3}" in present:
-        k_rest3 += 1
-    required = _property_names(0, [])
+    k_rest3 = _numbered(present, "f_rest")
+    required = _property_names(0, {})
     required.remove("nx"), required.remove("ny"), required.remove("nz")
     missing = [p for p in required if p not in present]
     if missing:
@@ -223,9 +230,8 @@ def read(path: str | os.PathLike) -> GaussianData:
 
     features = {}
     for feat in FEATURES:
-        names = [f"{feat}_{i}" for i in range(3)]
-        if all(p in present for p in names):
-            features[feat] = cols(*names)
+        if width := _numbered(present, feat):
+            features[feat] = cols(*[f"{feat}_{i}" for i in range(width)])
     rest = cols(*[f"f_rest_{i}" for i in range(k_rest3)]) if k_rest3 else np.zeros((n, 0), np.float32)
     data = GaussianData(
         means=cols("x", "y", "z"),

@@ -146,18 +146,21 @@ def update_parameters(
     state tensors v (Adam's exp_avg, exp_avg_sq; not the scalar step) by state_fn(name, key, v).
 
     The one place that changes the parameter set: params, optimiser param groups and state stay aligned.
+    A parameter that the optimiser does not train (no param group: a frozen one) is carried along all the same,
+    so every per-Gaussian tensor keeps the length of the others.
     """
     groups = {group["name"]: group for group in optimizer.param_groups}
     for name in names if names is not None else list(params.keys()):
         old = params[name]
         new = nn.Parameter(param_fn(name, old.detach()), requires_grad=old.requires_grad)
-        group = groups[name]
+        params[name] = new
+        if name not in groups:
+            continue
         old_state = optimizer.state.pop(old, {})
         new_state = {k: (state_fn(name, k, v) if k != "step" and isinstance(v, Tensor) and v.dim() > 0 else v) for k, v in old_state.items()}
-        group["params"] = [new]
+        groups[name]["params"] = [new]
         if new_state:
             optimizer.state[new] = new_state
-        params[name] = new
 
 
 def duplicate(params: nn.ParameterDict, optimizer: torch.optim.Optimizer, mask: Tensor) -> None:

@@ -46,7 +46,7 @@ class Gaussians:
     params["opacity_logits"]  [N]    logit of the opacity
     params["sh_dc"]           [N, 1, 3] SH degree-0 coefficient
     params["sh_rest"]         [N, K-1, 3] higher SH coefficients, K = (sh_degree + 1)^2
-    params["lang"], ["ins"]   [N, 3] optional feature vectors (stages 2 and 3)
+    params["lang"], ["ins"]   [N, C] optional feature vectors of any width C (stages 2 and 3)
     """
 
     params: nn.ParameterDict
