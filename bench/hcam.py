@@ -30,7 +30,8 @@ from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder, make_mask_generator
 from langsurf.stages.colmap import ColmapConfig, run_colmap
-from langsurf.stages.extract_hcam import ExtractHcamConfig, extract_image, load_image, pool_masks, run_extract_hcam, upsample
+from langsurf.scene_folder import read_image
+from langsurf.stages.extract_hcam import ExtractHcamConfig, extract_image, pool_masks, run_extract_hcam, upsample
 from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
 from langsurf.synth import SynthConfig, generate
 
@@ -89,7 +90,7 @@ def part_timings(data: Path, encoder_spec: str, masks_spec: str, max_image_size:
         best: dict[str, float] = {k: float("inf") for k in parts}
         for _ in range(3):
             t0 = time.perf_counter()
-            img = load_image(path, max_image_size)
+            img = read_image(path, max_image_size)
             t1 = time.perf_counter()
             dense = upsample(encoder.encode_image(img), *img.shape[:2])
             t2 = time.perf_counter()

@@ -29,7 +29,9 @@ from langsurf.formats import scene as scene_format
 from langsurf.runtime import keep_freed_memory
 from langsurf.splat import _cpu, losses
 from langsurf.splat.gaussians import init_from_points
-from langsurf.stages.train import TrainConfig, data_to_gaussians, load_views, make_optimizer, render_view, split_views
+from langsurf.scene_folder import load_views, split_views
+from langsurf.training.common import data_to_gaussians, make_optimizer, render_view
+from langsurf.training.stage1 import TrainConfig, learning_rates
 
 
 def main() -> int:
@@ -48,7 +50,7 @@ def main() -> int:
     train, _ = split_views(views, "every8")
     g0 = data_to_gaussians(ply_format.read(args.ply)) if args.ply else init_from_points(scene.points_xyz, scene.points_rgb, 3)
     models = [g0, copy.deepcopy(g0)]
-    opts = [make_optimizer(g, TrainConfig(), 1.0 / scene.scale) for g in models]
+    opts = [make_optimizer(g, learning_rates(TrainConfig(), 1.0 / scene.scale)) for g in models]
     cfg = losses.PhotometricLossConfig()
     times: list[list[float]] = [[], []]
     for it in range(args.iterations + 2):

@@ -23,7 +23,9 @@ from langsurf.formats import scene as scene_format
 from langsurf.runtime import keep_freed_memory
 from langsurf.splat import losses
 from langsurf.splat.gaussians import init_from_points
-from langsurf.stages.train import TrainConfig, data_to_gaussians, load_views, make_optimizer, render_view, split_views
+from langsurf.scene_folder import load_views, split_views
+from langsurf.training.common import data_to_gaussians, make_optimizer, render_view
+from langsurf.training.stage1 import TrainConfig, learning_rates
 
 
 def main() -> None:
@@ -39,7 +41,7 @@ def main() -> None:
     views, _ = load_views(args.scene, scene, 1)
     train, _ = split_views(views, "every8")
     g = data_to_gaussians(ply_format.read(args.ply)) if args.ply else init_from_points(scene.points_xyz, scene.points_rgb, 3)
-    opt = make_optimizer(g, TrainConfig(), 1.0 / scene.scale)
+    opt = make_optimizer(g, learning_rates(TrainConfig(), 1.0 / scene.scale))
     cfg = losses.PhotometricLossConfig()
     phases: dict[str, list[tuple[float, float]]] = {k: [] for k in ("render", "loss", "backward", "step")}
     for it in range(args.iterations + 2):

@@ -23,7 +23,9 @@ from langsurf.formats import gaussians as ply_format
 from langsurf.formats import scene as scene_format
 from langsurf.runtime import keep_freed_memory
 from langsurf.stages.colmap import ColmapConfig, run_colmap
-from langsurf.stages.train import TrainConfig, TrainPaths, data_to_gaussians, load_views, render_view, run_train, split_views
+from langsurf.scene_folder import load_views, split_views
+from langsurf.stages.train import TrainConfig, TrainPaths, run_train
+from langsurf.training.common import data_to_gaussians, render_view
 from langsurf.synth import SynthConfig, generate
 
 

@@ -9,14 +9,13 @@ import numpy as np
 import pytest
 
 from langsurf.stages.render import RenderConfig, RenderPaths, run_render
-from tests.test_train_scene import make_tiny_scene
 
 LANGSURF = [sys.executable, "-c", "from langsurf.cli.main import main; main()"]
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_tiny_scene(tmp_path_factory.mktemp("tiny"), views=4)
+@pytest.fixture
+def tiny(tiny_scene: Path) -> Path:
+    return tiny_scene
 
 
 def test_true_gaussians_reproduce_the_photos(tiny: Path, tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
 from tests.test_colmap_cli import langsurf
 from tests.test_import import make_transforms
-from tests.test_train_scene import make_tiny_scene
+from tests.scenes import make_tiny_scene
 
 TRAIN = ["train", "--iterations", "2", "--backend", "torch", "--save-every", "0", "--quiet"]
 

@@ -12,17 +12,26 @@ import pytest
 
 from langsurf.formats import checkpoint as ckpt_format
 from langsurf.formats import gaussians as ply_format
-from langsurf.stages.train import TrainConfig, TrainPaths, run_train, view_order
-from tests.test_train_scene import make_tiny_scene
+from langsurf.formats import scene as scene_format
+from langsurf.stages.train import TrainConfig, TrainPaths, run_train
+from langsurf.training.common import view_order
+from tests.scenes import make_tiny_scene
 
 LANGSURF = [sys.executable, "-c", "from langsurf.cli.main import main; main()"]
 # A schedule that densifies, splits, prunes and resets opacity within a few iterations.
 FAST = ["--backend", "torch", "--densify-from", "4", "--densify-every", "4", "--densify-until", "30", "--opacity-reset-every", "16", "--sh-every", "8"]
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_tiny_scene(tmp_path_factory.mktemp("tiny"))
+@pytest.fixture
+def tiny(tiny_scene: Path) -> Path:
+    return tiny_scene
+
+
+def test_tiny_scene_has_content(tiny: Path) -> None:
+    image = cv2.imread(str(tiny / "images" / "v00.png"))
+    assert image.shape == (48, 64, 3)
+    assert image.std() > 10  # not a blank frame
+    assert len(scene_format.read(tiny / "scene.h5").images) == 6
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -111,6 +120,9 @@ def test_sigint_saves_checkpoint(tiny: Path, tmp_path: Path) -> None:
     ck = ckpt_format.read(data / "stage1.ckpt")
     assert 0 < ck.iteration < 500
     assert not (data / "stage1.ply").exists()
+    last = err.strip().splitlines()[-1]  # what the user reads: what was kept, how to continue
+    assert f"interrupted: training stopped by SIGINT at iteration {ck.iteration} of 500" in last
+    assert f"checkpoint saved to {data / 'stage1.ckpt'}" in last and "--resume" in last
 
 
 def _error(result: subprocess.CompletedProcess) -> str:
@@ -121,7 +133,9 @@ def _error(result: subprocess.CompletedProcess) -> str:
 
 
 def test_bad_inputs_via_cli(tiny: Path, tmp_path: Path) -> None:
-    assert "scene.h5: file not found" in _error(_train(str(tmp_path / "nowhere")))
+    for command in ("train", "render"):
+        message = _error(_cli(command, str(tmp_path / "nowhere"), *(["--out", str(tmp_path / "r")] if command == "render" else [])))
+        assert f"{tmp_path / 'nowhere' / 'scene.h5'}: not found; run `langsurf colmap" in message
 
     data = _copy(tiny, tmp_path / "missing")
     (data / "images" / "v03.png").unlink()

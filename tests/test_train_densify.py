@@ -5,13 +5,14 @@ import torch
 from langsurf.splat.densify import DensifyStrategy, duplicate, remove, split, update_parameters
 from langsurf.splat.gaussians import Gaussians, init_from_points
 from langsurf.splat.rasterize import RenderOutput
-from langsurf.stages.train import TrainConfig, make_optimizer
+from langsurf.training.common import make_optimizer
+from langsurf.training.stage1 import TrainConfig, learning_rates
 
 
 def _model(n: int = 10, seed: int = 0) -> tuple[Gaussians, torch.optim.Adam]:
     torch.manual_seed(seed)
     g = init_from_points(torch.rand(n, 3).numpy(), (torch.rand(n, 3) * 255).byte().numpy(), sh_degree=1)
-    opt = make_optimizer(g, TrainConfig(), extent=1.0)
+    opt = make_optimizer(g, learning_rates(TrainConfig(), extent=1.0))
     loss = sum((p * torch.randn_like(p)).sum() for p in g.params.values())
     loss.backward()
     opt.step()

@@ -7,7 +7,7 @@ import sys
 import typer
 
 from langsurf import __version__
-from langsurf.errors import LangsurfError
+from langsurf.errors import Interrupted, LangsurfError
 from langsurf.runtime import keep_freed_memory
 
 app = typer.Typer(
@@ -48,15 +48,16 @@ app.command("info")(info.info)
 
 
 def main() -> None:
-    """Run the CLI: bad input is one line on stderr and exit code 2; a bug keeps its traceback (exit 1)."""
+    """Run the CLI: bad input is one line on stderr and exit code 2, Ctrl-C says what was kept (exit 130); a bug
+    keeps its traceback (exit 1)."""
     keep_freed_memory()
     try:
         app(standalone_mode=True)
     except LangsurfError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except Interrupted as e:  # typer turns a bare KeyboardInterrupt into a silent exit 130: stages raise this
+        print(f"interrupted: {e}", file=sys.stderr)
         sys.exit(130)
 
 

@@ -33,7 +33,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from langsurf.errors import LangsurfError
+from langsurf.errors import LangsurfError, listing
 from langsurf.formats.common import atomic_path, file_digest, open_h5, provenance, read_json_attr, write_attrs
 
 KIND = "langsurf.scene"
@@ -227,9 +227,8 @@ def check_image_digests(scene: Scene, scene_path: str | os.PathLike, digests: Ma
     """
     changed = [img.name for img in scene.images if img.sha256 and img.name in digests and digests[img.name] != img.sha256]
     if changed:
-        shown = ", ".join((Path(scene.image_dir) / n).as_posix() for n in changed[:3])
-        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
-        what = f"image {shown} is" if len(changed) == 1 else f"images {shown}{more} are"
+        shown = listing([(Path(scene.image_dir) / n).as_posix() for n in changed])
+        what = f"image {shown} is" if len(changed) == 1 else f"images {shown} are"
         raise LangsurfError(
             f"{scene_path}: {what} not what this scene.h5 was made from (the content changed since "
             f"`langsurf colmap`); rerun `langsurf colmap {Path(scene_path).parent}`"

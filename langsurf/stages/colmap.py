@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 import pycolmap
 
+from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest, read_json_attr
@@ -49,7 +50,6 @@ SFM_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OP
 IMPORTERS: dict[str, ModuleType] = {"colmap": colmap_model, "transforms": transforms_json, "strecha": strecha}
 EXHAUSTIVE_MAX_IMAGES = 150  # "auto" matching: all pairs up to this many images, sequential beyond
 FOCAL_RATIO_RANGE = (0.1, 10.0)  # plausible focal length / max(width, height); outside it the model is rejected
-SCENE_FILE = "scene.h5"
 SPARSE_DIR = "sparse/0"
 UNDISTORTED_DIR = "undistorted"
 
@@ -92,7 +92,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     _check_config(config)
     if not data_dir.is_dir():
         raise LangsurfError(f"{data_dir}: not a folder")
-    scene_path = data_dir / SCENE_FILE
+    scene_path = data_dir / scene_folder.SCENE
     if scene_path.is_dir():
         raise LangsurfError(f"{scene_path}: is a folder, not a scene.h5 file; move it away (--force does not delete folders)")
     existing = None if config.force else _existing_scene(scene_path)

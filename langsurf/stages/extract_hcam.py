@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse
 import torch
 
+from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
@@ -66,12 +67,10 @@ class ExtractHcamResult:
 def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress = no_progress) -> ExtractHcamResult:
     """Extract hcam.h5 for the scene in folder `data`."""
     start = time.perf_counter()
-    scene_path = data / "scene.h5"
-    if not scene_path.is_file():
-        raise LangsurfError(f"{scene_path}: not found; run `langsurf colmap {data}` (or an importer) first")
+    scene_path = data / scene_folder.SCENE
     if config.max_image_size < 0:
         raise LangsurfError(f"--max-image-size {config.max_image_size}: must be positive, or 0 for full size")
-    scene = scene_format.read(scene_path)
+    scene = scene_folder.read_scene(scene_path)
     encoder = make_encoder(config.encoder)
     masker = make_mask_generator(config.masks)
     options = _jsonable({
@@ -80,12 +79,9 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
         "max_image_size": config.max_image_size,
     })
     paths = [scene.image_path(data, i) for i in range(len(scene.images))]
-    for path in paths:
-        if not path.is_file():
-            raise LangsurfError(f"{path}: image listed in {scene_path} not found")
-    digests = [file_digest(p) for p in paths]
-    scene_format.check_image_digests(scene, scene_path, {img.name: d for img, d in zip(scene.images, digests)})
-    out = data / hcam_format.FILENAME
+    by_image = scene_format.verify_image_files(scene, scene_path)
+    digests = [by_image[img.name] for img in scene.images]
+    out = data / scene_folder.HCAM
     parts = data / PARTS_DIR
     if config.force:
         shutil.rmtree(parts, ignore_errors=True)
@@ -126,7 +122,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
         if i in done:
             continue
         t0 = time.perf_counter()
-        image = load_image(path, config.max_image_size)
+        image = scene_folder.read_image(path, config.max_image_size)
         seg, features = extract_image(image, encoder, masker)
         done[i] = HcamImage(scene.images[i].name, digests[i], seg, features)
         timings.append(time.perf_counter() - t0)
@@ -142,14 +138,6 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
     if preview_dir is not None:  # images reused from an earlier run get their preview too
         _write_missing_previews(data, hcam)
     return _result(out, hcam, len(timings), reused, False, start, timings, preview_dir)
-
-
-def load_image(path: Path, max_size: int) -> np.ndarray:
-    """[H, W, 3] uint8 RGB, downscaled (area filter) so that its longest side is at most `max_size` (0 = any)."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise LangsurfError(f"{path}: not a readable image")
-    return cv2.cvtColor(fit_within(bgr, max_size), cv2.COLOR_BGR2RGB)
 
 
 def extract_image(
@@ -233,8 +221,8 @@ def write_preview(path: Path, img: HcamImage) -> None:
 
 
 def _preview_path(data: Path, image_name: str) -> Path:
-    """DATA/hcam_preview/<image name without suffix, folders joined by __>.png"""
-    return data / PREVIEW_DIR / (Path(image_name).with_suffix("").as_posix().replace("/", "__") + ".png")
+    """DATA/hcam_preview/<flat image name>.png"""
+    return data / PREVIEW_DIR / (scene_folder.flat_name(image_name) + ".png")
 
 
 def _write_missing_previews(data: Path, hcam: Hcam) -> Path:

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import hcam as hcam_format
-from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
 from langsurf.models import autoencoder as ae_model
 from langsurf.models.base import LEVELS
@@ -56,17 +56,11 @@ class FitAutoencoderResult:
 def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Progress = no_progress) -> FitAutoencoderResult:
     """Fit DATA/autoencoder.h5 on the features of DATA/hcam.h5 and write the latents into hcam.h5."""
     start = time.perf_counter()
-    scene_path, hcam_path, out = data / "scene.h5", data / hcam_format.FILENAME, data / ae_format.FILENAME
-    if not scene_path.is_file():
-        raise LangsurfError(f"{scene_path}: not found; run `langsurf colmap {data}` (or an importer) first")
-    if not hcam_path.is_file():
-        raise LangsurfError(f"{hcam_path}: not found; run `langsurf extract-hcam {data}` first")
+    scene_path, hcam_path, out = data / scene_folder.SCENE, data / scene_folder.HCAM, data / scene_folder.AUTOENCODER
     if not 0.0 < config.heldout < 1.0:
         raise LangsurfError(f"--heldout {config.heldout}: must be between 0 and 1")
-    scene = scene_format.read(scene_path)
-    hcam = hcam_format.read(hcam_path)
-    digests = scene_format.verify_image_files(scene, scene_path)
-    hcam_format.check_images(hcam, digests, hcam_path)
+    scene = scene_folder.read_scene(scene_path)
+    hcam, _ = scene_folder.read_hcam(scene, scene_path, hcam_path)
 
     features = np.concatenate([img.features[level] for img in hcam.images for level in LEVELS])  # [N, D]
     if len(features) < MIN_SEGMENTS:

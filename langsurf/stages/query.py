@@ -28,7 +28,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from langsurf.errors import LangsurfError
+from langsurf import scene_folder
+from langsurf.errors import LangsurfError, listing
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import atomic_path, file_digest, provenance
@@ -36,11 +37,8 @@ from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder
 from langsurf.progress import Progress, no_progress
-from langsurf.stages.extract_hcam import load_image
-from langsurf.stages.render import select_views, write_png
-from langsurf.stages.train import TrainConfig
 
-EVAL_SPLIT = TrainConfig.eval_split  # test views: those `langsurf train` holds out by default (every 8th)
+EVAL_SPLIT = scene_folder.DEFAULT_EVAL_SPLIT  # test views: those `langsurf train` holds out by default (every 8th)
 PNG_SUFFIXES = ("_heatmap.png", "_mask.png", "_overlay.png")
 SUMMARY_FILES = ("query.csv", "query.json")
 COLUMNS = ["view", "split", "level", "max_relevancy", "mask_area", "mask_pixels"]
@@ -100,18 +98,12 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         raise LangsurfError(f"--level {config.level!r}: must be auto, {', '.join(LEVELS)}")
     if not 0.0 < config.threshold < 1.0:
         raise LangsurfError(f"--threshold {config.threshold}: must be between 0 and 1 (of the normalised relevancy)")
-    if not paths.scene.is_file():
-        raise LangsurfError(f"{paths.scene}: not found; run `langsurf colmap {data}` (or an importer) first")
-    if not paths.hcam.is_file():
-        raise LangsurfError(f"{paths.hcam}: not found; run `langsurf extract-hcam {data}` first")
-
-    scene = scene_format.read(paths.scene)
-    selected = select_views(scene.images, [], config.views, EVAL_SPLIT)
+    scene_folder.require(paths.hcam, f"`langsurf extract-hcam {data}`")
+    scene = scene_folder.read_scene(paths.scene)
+    selected = scene_folder.select_views(scene.images, [], config.views, EVAL_SPLIT)
     if not selected:
         raise LangsurfError(f"--views {config.views!r}: selects no view of {paths.scene} (use --views all)")
-    hcam = hcam_format.read(paths.hcam, maps={img.name for _, img in selected})
-    digests = scene_format.verify_image_files(scene, paths.scene)
-    hcam_format.check_images(hcam, digests, paths.hcam)
+    hcam, _ = scene_folder.read_hcam(scene, paths.scene, paths.hcam, maps={img.name for _, img in selected})
     try:
         encoder = make_encoder(hcam.encoder)
     except LangsurfError as e:
@@ -132,15 +124,15 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         maps = rel.level_maps(img.seg, img.features, query, negatives)  # level -> [H, W]
         level, heat = rel.best_level(maps if config.level == "auto" else {config.level: maps[config.level]}, config.smooth_size)
         mask = heat > config.threshold  # [H, W] bool
-        photo = load_image(scene.image_path(data, index[view.name]), max_image_size)
+        photo = scene_folder.read_image(scene.image_path(data, index[view.name]), max_image_size)
         if photo.shape[:2] != heat.shape:
             photo = cv2.resize(photo, heat.shape[::-1], interpolation=cv2.INTER_AREA)
-        stem = Path(view.name).with_suffix("").as_posix().replace("/", "_")
-        heat_rgb = _turbo(heat)
+        stem = scene_folder.flat_name(view.name)
+        heat_rgb = scene_folder.turbo(heat)
         photo_rgb = photo / 255.0
         overlay = np.where(mask[..., None], 0.4 * photo_rgb + 0.6 * heat_rgb, 0.45 * photo_rgb)
         for suffix, rgb in zip(PNG_SUFFIXES, (heat_rgb, np.repeat(mask[..., None], 3, axis=2).astype(np.float64), overlay)):
-            write_png(paths.heatmaps / f"{stem}{suffix}", rgb)
+            scene_folder.write_png(paths.heatmaps / f"{stem}{suffix}", rgb)
             written.append(f"{stem}{suffix}")
         result.rows.append({
             "view": view.name, "split": split, "level": level, "max_relevancy": round(float(maps[level].max()), 4),
@@ -169,12 +161,6 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     return result
 
 
-def _turbo(values: np.ndarray) -> np.ndarray:
-    """[H, W] in [0, 1] -> [H, W, 3] RGB in [0, 1], turbo colour map (0 dark blue, 1 dark red)."""
-    bgr = cv2.applyColorMap((np.clip(values, 0, 1) * 255).round().astype(np.uint8), cv2.COLORMAP_TURBO)
-    return bgr[..., ::-1] / 255.0
-
-
 def _is_query_output(name: str) -> bool:
     """A file this stage writes (or the temporary file of one, left by a killed run)."""
     return name in SUMMARY_FILES or name.endswith(PNG_SUFFIXES) or (name.startswith(".") and name.endswith(".tmp"))
@@ -188,9 +174,8 @@ def _check_folder(folder: Path, force: bool) -> bool:
         return True
     foreign = sorted(p.name for p in folder.iterdir() if not (p.is_file() and _is_query_output(p.name)))
     if foreign and not force:
-        more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
         raise LangsurfError(
-            f"--heatmaps {folder}: folder holds files that are not query outputs ({', '.join(foreign[:3])}{more}); "
+            f"--heatmaps {folder}: folder holds files that are not query outputs ({listing(foreign)}); "
             "choose another folder or pass --force to write into it"
         )
     return not foreign

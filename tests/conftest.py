@@ -1,0 +1,18 @@
+"""Session-scoped synthetic scenes, each built once and shared by every test module that needs it.
+
+A test that changes a scene copies it first (`shutil.copytree(scene, tmp_path / ...)`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.scenes import make_tiny_scene
+
+
+@pytest.fixture(scope="session")
+def tiny_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """6 views of 64x48 rendered from 150 known Gaussians: scene.h5, images/, truth.ply."""
+    return make_tiny_scene(tmp_path_factory.mktemp("tiny"))
