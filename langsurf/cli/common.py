@@ -8,11 +8,13 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Optional
 
 import typer
 
+from langsurf import scene_folder
 from langsurf.progress import Progress
 
 DataArg = Annotated[
@@ -29,6 +31,52 @@ BackendOpt = Annotated[
         help="Rasterizer: auto (gsplat on CUDA, else the compiled CPU kernel, else the PyTorch reference), cpu, torch, gsplat.",
     ),
 ]
+
+
+class Background(str, Enum):
+    black = "black"
+    white = "white"
+
+
+class EvalSplit(str, Enum):
+    every8 = "every8"
+    none = "none"
+
+
+class Level(str, Enum):
+    auto = "auto"
+    s = "s"
+    m = "m"
+    l = "l"  # noqa: E741
+
+
+# The options several commands share, declared once: the same name means the same thing everywhere.
+SceneOpt = Annotated[Optional[Path], typer.Option("--scene", help=f"scene.h5 with the posed photos (default DATA/{scene_folder.SCENE}).")]
+TestSceneOpt = Annotated[
+    Optional[Path],
+    typer.Option("--test-scene", help="A second scene.h5 in the same world frame (e.g. imported from held-out photos): all its images are extra test views."),
+]
+ViewsOpt = Annotated[
+    str, typer.Option("--views", help="test (every 8th image, held out of training), train, all, or comma-separated image indices or names.")
+]
+DownscaleOpt = Annotated[
+    Optional[int],
+    typer.Option(
+        "--downscale",
+        help="Image downscale factor, 1 = full resolution. Default: in train, the power of two that brings the longer side to <= 320 px (CPU); "
+        "in render, the one the PLY was trained with.",
+    ),
+]
+BackgroundOpt = Annotated[
+    Optional[Background], typer.Option("--background", help="Background colour. Default: black in train; in render, the one the PLY was trained with.")
+]
+EvalSplitOpt = Annotated[EvalSplit, typer.Option("--eval-split", help="every8: every 8th image is held out for evaluation; none: train on all images.")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed (initialisation, order, splits).")]
+
+
+def optional_value(choice: Enum | None) -> Any:
+    """The value of an Enum option, None when the option was not given."""
+    return None if choice is None else choice.value
 
 
 class _PlainProgress:

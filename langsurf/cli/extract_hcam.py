@@ -10,12 +10,14 @@ import typer
 from langsurf.cli.common import DataArg, ForceOpt, JsonOpt, QuietOpt, print_summary, progress_display
 from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
 
+_D = ExtractHcamConfig()
+
 
 def extract_hcam(
     data: DataArg = Path("."),
-    encoder: Annotated[str, typer.Option(help="Dense feature encoder: palette (built in, colour words only), onnx:DIR or transformers:DIR_OR_ID. See `langsurf models`.")] = "palette",
-    masks: Annotated[str, typer.Option(help="Mask generator: classic (built in), onnx:DIR (SAM) or transformers:DIR_OR_ID. See `langsurf models`.")] = "classic",
-    max_image_size: Annotated[int, typer.Option(help="Downscale images so their longest side is at most this many pixels (0: full size). The maps in hcam.h5 have this size.")] = 640,
+    encoder: Annotated[str, typer.Option(help="Dense feature encoder: palette (built in, colour words only), onnx:DIR or transformers:DIR_OR_ID. See `langsurf models`.")] = _D.encoder,
+    masks: Annotated[str, typer.Option(help="Mask generator: classic (built in), onnx:DIR (SAM) or transformers:DIR_OR_ID. See `langsurf models`.")] = _D.masks,
+    max_image_size: Annotated[int, typer.Option(help="Longest side, in px, of the images the features and masks are computed on (0: full size); the maps in hcam.h5 have this size. Not the SfM size of `colmap --max-image-size`.")] = _D.max_image_size,
     preview: Annotated[bool, typer.Option("--preview", help="Also write DATA/hcam_preview/<image>.png: s/m/l segments (top) and a PCA colouring of their features (bottom).")] = False,
     force: ForceOpt = False,
     quiet: QuietOpt = False,

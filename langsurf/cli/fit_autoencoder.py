@@ -10,15 +10,17 @@ import typer
 from langsurf.cli.common import DataArg, ForceOpt, JsonOpt, QuietOpt, print_summary, progress_display
 from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
 
+_D = FitAutoencoderConfig()
+
 
 def fit_autoencoder(
     data: DataArg = Path("."),
-    epochs: Annotated[int, typer.Option(help="Training epochs (LangSplat/paper: 100), cut so that the total stays under --max-steps.")] = 100,
-    max_steps: Annotated[int, typer.Option(help="Cap on the total number of batches, so that big scenes stay practical on a CPU (a batch takes ~10 ms on 2 cores: 20000 is ~3 min). A 24-view synthetic scene (~4400 segments, 70 batches/epoch) runs all 100 epochs; raise the cap on a GPU.")] = 20000,
-    batch_size: Annotated[int, typer.Option(help="Batch size (paper: 64).")] = 64,
-    lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 7e-4).")] = 7e-4,
-    heldout: Annotated[float, typer.Option(help="Share of the segments held out of training to measure the reconstruction.")] = 0.1,
-    seed: Annotated[int, typer.Option(help="Seed of the split, the initialisation and the batch order.")] = 0,
+    epochs: Annotated[int, typer.Option(help="Training epochs (LangSplat/paper: 100), cut so that the total stays under --max-steps.")] = _D.epochs,
+    max_steps: Annotated[int, typer.Option(help="Cap on the total number of batches, so that big scenes stay practical on a CPU (a batch takes ~10 ms on 2 cores: 20000 is ~3 min). A 24-view synthetic scene (~4400 segments, 70 batches/epoch) runs all 100 epochs; raise the cap on a GPU.")] = _D.max_steps,
+    batch_size: Annotated[int, typer.Option(help="Batch size (paper: 64).")] = _D.batch_size,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 7e-4).")] = _D.lr,
+    heldout: Annotated[float, typer.Option(help="Share of the segments held out of training to measure the reconstruction.")] = _D.heldout,
+    seed: Annotated[int, typer.Option(help="Seed of the split, the initialisation and the batch order.")] = _D.seed,
     force: ForceOpt = False,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,

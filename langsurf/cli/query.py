@@ -7,9 +7,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from langsurf.cli.common import DataArg, JsonOpt, QuietOpt, print_summary, print_view_rows, progress_display
-from langsurf.models.relevancy import THRESHOLD
+from langsurf import scene_folder
+from langsurf.cli.common import DataArg, JsonOpt, Level, QuietOpt, SceneOpt, ViewsOpt, print_summary, print_view_rows, progress_display
 from langsurf.stages.query import QueryConfig, QueryPaths, run_query
+
+_D = QueryConfig(text="")
 
 
 def query(
@@ -17,19 +19,19 @@ def query(
     text: Annotated[str, typer.Option("--text", help='What to look for, e.g. "red" (the built-in palette encoder knows colour words only).')] = "",
     heatmaps: Annotated[Path, typer.Option("--heatmaps", help="Folder for the heatmap, mask and overlay PNGs per view and query.csv / query.json.")] = Path("heatmaps"),
     out: Annotated[Optional[Path], typer.Option("--out", help="PLY point cloud of the 3D answer: needs `langsurf train --stage 2`, not in this version yet.")] = None,
-    views: Annotated[str, typer.Option("--views", help="test (every 8th image), train, all, or comma-separated image indices or names.")] = "test",
-    level: Annotated[str, typer.Option("--level", help="Mask level: auto (per view, the one with the highest relevancy, as LangSplat's mIoU), s, m or l.")] = "auto",
-    threshold: Annotated[float, typer.Option("--threshold", help="Mask threshold on the min-max normalised relevancy.")] = THRESHOLD,
-    scene: Annotated[Optional[Path], typer.Option("--scene", help="scene.h5 with the views (default DATA/scene.h5).")] = None,
-    hcam: Annotated[Optional[Path], typer.Option("--hcam", help="hcam.h5 with the segment features (default DATA/hcam.h5).")] = None,
+    views: ViewsOpt = _D.views,
+    level: Annotated[Level, typer.Option("--level", help="Mask level: auto (per view, the one with the highest relevancy, as LangSplat's mIoU), s, m or l.")] = Level(_D.level),
+    threshold: Annotated[float, typer.Option("--threshold", help="Mask threshold on the min-max normalised relevancy.")] = _D.threshold,
+    scene: SceneOpt = None,
+    hcam: Annotated[Optional[Path], typer.Option("--hcam", help=f"hcam.h5 with the segment features (default DATA/{scene_folder.HCAM}).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Write into a --heatmaps folder that holds other files.")] = False,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Relevancy of a text to every s/m/l segment of hcam.h5 (LERF/LangSplat), per view: a heatmap, the mask of
     the answer and an overlay on the photo. Works before any 3D training; the 3D answer (--out) needs stage 2."""
-    paths = QueryPaths(scene=scene or data / "scene.h5", hcam=hcam or data / "hcam.h5", heatmaps=heatmaps, out_ply=out)
-    config = QueryConfig(text=text, views=views, level=level, threshold=threshold, force=force)
+    paths = QueryPaths(scene=scene or data / scene_folder.SCENE, hcam=hcam or data / scene_folder.HCAM, heatmaps=heatmaps, out_ply=out)
+    config = QueryConfig(text=text, views=views, level=level.value, threshold=threshold, force=force)
     with progress_display(quiet) as progress:
         result = run_query(paths, config, progress)
     if not as_json:

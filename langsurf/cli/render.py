@@ -7,26 +7,32 @@ from typing import Annotated, Optional
 
 import typer
 
-from langsurf.cli.common import BackendOpt, DataArg, JsonOpt, QuietOpt, print_summary, print_view_rows, progress_display
+from langsurf import scene_folder
+from langsurf.cli.common import (
+    BackendOpt, BackgroundOpt, DataArg, DownscaleOpt, JsonOpt, QuietOpt, SceneOpt, TestSceneOpt, ViewsOpt, optional_value, print_summary,
+    print_view_rows, progress_display,
+)
 from langsurf.stages.render import RenderConfig, RenderPaths, run_render
+
+_D = RenderConfig()
 
 
 def render(
     data: DataArg = Path("."),
     out: Annotated[Path, typer.Option("--out", help="Folder for the PNGs and metrics.csv / metrics.json.")] = Path("renders"),
     ply: Annotated[Optional[Path], typer.Option("--ply", help="Gaussian PLY to render (default DATA/stage1.ply); any 3DGS PLY works.")] = None,
-    scene: Annotated[Optional[Path], typer.Option("--scene", help="scene.h5 with the views (default DATA/scene.h5).")] = None,
-    views: Annotated[str, typer.Option("--views", help="test (held-out views), train, all, or comma-separated image indices or names.")] = "test",
-    test_scene: Annotated[Optional[Path], typer.Option("--test-scene", help="A second scene.h5 whose images are extra test views (as in training).")] = None,
-    downscale: Annotated[Optional[int], typer.Option("--downscale", help="Image downscale (default: the one used in training).")] = None,
-    background: Annotated[Optional[str], typer.Option("--background", help="black or white (default: the one used in training).")] = None,
-    backend: BackendOpt = "auto",
+    scene: SceneOpt = None,
+    views: ViewsOpt = _D.views,
+    test_scene: TestSceneOpt = None,
+    downscale: DownscaleOpt = None,
+    background: BackgroundOpt = None,
+    backend: BackendOpt = _D.backend,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Render colour, depth and normal PNGs, a photo | render side-by-side, and PSNR / SSIM per view."""
-    paths = RenderPaths(scene=scene or data / "scene.h5", ply=ply or data / "stage1.ply", out_dir=out, test_scene=test_scene)
-    config = RenderConfig(views=views, downscale=downscale, background=background, backend=backend)
+    paths = RenderPaths(scene=scene or data / scene_folder.SCENE, ply=ply or data / scene_folder.stage_ply(1), out_dir=out, test_scene=test_scene)
+    config = RenderConfig(views=views, downscale=downscale, background=optional_value(background), backend=backend)
     with progress_display(quiet) as progress:
         result = run_render(paths, config, progress)
     if not as_json:

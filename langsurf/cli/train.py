@@ -7,7 +7,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from langsurf.cli.common import BackendOpt, DataArg, ForceOpt, JsonOpt, QuietOpt, print_summary, progress_display
+from langsurf import scene_folder
+from langsurf.cli.common import (
+    BackendOpt, BackgroundOpt, DataArg, DownscaleOpt, EvalSplit, EvalSplitOpt, ForceOpt, JsonOpt, QuietOpt, SceneOpt, SeedOpt, TestSceneOpt,
+    optional_value, print_summary, progress_display,
+)
 from langsurf.stages.train import TrainConfig, TrainPaths, run_train
 
 _D = TrainConfig()
@@ -16,13 +20,13 @@ _D = TrainConfig()
 def train(
     data: DataArg = Path("."),
     stage: Annotated[int, typer.Option("--stage", help="1: RGB + flatten loss (3DGS/PGSR). 2, 3: not implemented yet.")] = 1,
-    scene: Annotated[Optional[Path], typer.Option("--scene", help="scene.h5 to train on (default DATA/scene.h5).")] = None,
+    scene: SceneOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="PLY to write (default DATA/stage1.ply); the checkpoint goes beside it (.ckpt).")] = None,
-    test_scene: Annotated[Optional[Path], typer.Option("--test-scene", help="A second scene.h5 in the same world frame (e.g. imported from held-out photos): all its images are extra test views.")] = None,
+    test_scene: TestSceneOpt = None,
     iterations: Annotated[Optional[int], typer.Option("--iterations", help="Training iterations. Default scales to the scene for a CPU: 180 per training view, within 2000-7000. The paper's stage 1 (GPU): 7000.")] = None,
-    downscale: Annotated[Optional[int], typer.Option("--downscale", help="Image downscale factor. Default: the power of two that brings the longer side to <= 320 px (CPU); 1 for full resolution.")] = None,
-    eval_split: Annotated[str, typer.Option("--eval-split", help="every8: every 8th image is held out for evaluation; none: train on all images.")] = _D.eval_split,
-    seed: Annotated[int, typer.Option("--seed", help="Random seed (initialisation, view order, splits).")] = _D.seed,
+    downscale: DownscaleOpt = None,
+    eval_split: EvalSplitOpt = EvalSplit(_D.eval_split),
+    seed: SeedOpt = _D.seed,
     sh_degree: Annotated[int, typer.Option("--sh-degree", help="Final spherical-harmonics degree (0-3), raised one step every --sh-every iterations.")] = _D.sh_degree,
     sh_every: Annotated[Optional[int], typer.Option("--sh-every", help="Iterations per SH degree step. Default: iterations/7 (3DGS: 1000).")] = None,
     max_gaussians: Annotated[Optional[int], typer.Option("--max-gaussians", help="Cap on the number of Gaussians (densification stops growing there). Default: one per pixel of a training image (CPU); 3DGS has no cap.")] = None,
@@ -34,7 +38,7 @@ def train(
     l1_weight: Annotated[float, typer.Option("--l1-weight", help="Weight of L1 (0 = off).")] = _D.l1_weight,
     ssim_weight: Annotated[float, typer.Option("--ssim-weight", help="Weight of 1 - SSIM (0 = off).")] = _D.ssim_weight,
     flatten_weight: Annotated[float, typer.Option("--flatten-weight", help="Weight of PGSR's flatten loss mean(min scale), scales in normalised scene units (0 = off).")] = _D.flatten_weight,
-    background: Annotated[str, typer.Option("--background", help="Background colour: black or white.")] = _D.background,
+    background: BackgroundOpt = None,
     save_every: Annotated[int, typer.Option("--save-every", help="Write the checkpoint every N iterations (0: only at the end and on Ctrl-C).")] = _D.save_every,
     eval_every: Annotated[int, typer.Option("--eval-every", help="Evaluate the test views every N iterations (0: only at the end); not counted as training time.")] = _D.eval_every,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint beside the output PLY (same inputs and options).")] = False,
@@ -50,13 +54,13 @@ def train(
     --densify-every 100 --opacity-reset-every 3000 --sh-every 1000. Ctrl-C saves a checkpoint; --resume continues.
     """
     config = TrainConfig(
-        stage=stage, iterations=iterations, downscale=downscale, eval_split=eval_split, seed=seed, sh_degree=sh_degree,
+        stage=stage, iterations=iterations, downscale=downscale, eval_split=eval_split.value, seed=seed, sh_degree=sh_degree,
         sh_every=sh_every, max_gaussians=max_gaussians, densify_from=densify_from, densify_until=densify_until,
         densify_every=densify_every, opacity_reset_every=opacity_reset_every, grad_threshold=grad_threshold,
-        l1_weight=l1_weight, ssim_weight=ssim_weight, flatten_weight=flatten_weight, background=background,
+        l1_weight=l1_weight, ssim_weight=ssim_weight, flatten_weight=flatten_weight, background=optional_value(background) or _D.background,
         save_every=save_every, eval_every=eval_every, backend=backend,
     )
-    paths = TrainPaths(scene=scene or data / "scene.h5", out=out or data / f"stage{stage}.ply", test_scene=test_scene)
+    paths = TrainPaths(scene=scene or data / scene_folder.SCENE, out=out or data / scene_folder.stage_ply(stage), test_scene=test_scene)
     with progress_display(quiet) as progress:
         result = run_train(paths, config, progress, resume=resume, force=force)
     if result.up_to_date and not as_json:
