@@ -24,7 +24,7 @@ import scipy.sparse
 import torch
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
@@ -118,18 +118,24 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
     preview_dir = data / PREVIEW_DIR if config.preview else None
     timings: list[float] = []
     progress("extract-hcam", len(done), len(scene.images))
-    for i, path in enumerate(paths):
-        if i in done:
-            continue
-        t0 = time.perf_counter()
-        image = scene_folder.read_image(path, config.max_image_size)
-        seg, features = extract_image(image, encoder, masker)
-        done[i] = HcamImage(scene.images[i].name, digests[i], seg, features)
-        timings.append(time.perf_counter() - t0)
-        hcam_format.write(parts / f"{i:05d}.h5", Hcam(encoder.name, masker.name, encoder.dim, [done[i]], {"scene": ""}, options))
-        if preview_dir is not None:
-            write_preview(_preview_path(data, done[i].name), done[i])
-        progress("extract-hcam", len(done), len(scene.images), image=scene.images[i].name)
+    try:
+        for i, path in enumerate(paths):
+            if i in done:
+                continue
+            t0 = time.perf_counter()
+            image = scene_folder.read_image(path, config.max_image_size)
+            seg, features = extract_image(image, encoder, masker)
+            done[i] = HcamImage(scene.images[i].name, digests[i], seg, features)
+            timings.append(time.perf_counter() - t0)
+            hcam_format.write(parts / f"{i:05d}.h5", Hcam(encoder.name, masker.name, encoder.dim, [done[i]], {"scene": ""}, options))
+            if preview_dir is not None:
+                write_preview(_preview_path(data, done[i].name), done[i])
+            progress("extract-hcam", len(done), len(scene.images), image=scene.images[i].name)
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"extract-hcam stopped after {len(done)} of {len(scene.images)} images; they are kept in {parts}; "
+            "run the same command again to continue"
+        ) from None
 
     hcam = Hcam(encoder.name, masker.name, encoder.dim, [done[i] for i in range(len(scene.images))],
                 {"scene": file_digest(scene_path)}, options)

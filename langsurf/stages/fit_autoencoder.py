@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats.common import file_digest
@@ -79,7 +79,10 @@ def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Prog
     torch.manual_seed(config.seed)
     model = ae_model.LangAutoencoder(hcam.dim)
     train_config = ae_model.TrainConfig(config.epochs, config.max_steps, config.batch_size, config.lr, config.seed)
-    epochs = ae_model.train(model, train, train_config, progress)
+    try:
+        epochs = ae_model.train(model, train, train_config, progress)
+    except KeyboardInterrupt:
+        raise Interrupted(f"fit-autoencoder stopped before the end: nothing was written, {hcam_path} is unchanged; run the same command again") from None
     held_cos = ae_model.reconstruction_cosine(model, held)
     train_cos = ae_model.reconstruction_cosine(model, train)
 
