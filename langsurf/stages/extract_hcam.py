@@ -29,7 +29,7 @@ from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
 from langsurf.formats.hcam import Hcam, HcamImage
-from langsurf.models.base import LEVELS, DenseEncoder, MaskGenerator, fit_within
+from langsurf.models.base import LEVELS, DenseEncoder, MaskGenerator
 from langsurf.models.registry import make_encoder, make_mask_generator
 from langsurf.progress import Progress, no_progress
 

@@ -30,8 +30,6 @@ import numpy as np
 
 from langsurf import scene_folder
 from langsurf.errors import LangsurfError, listing
-from langsurf.formats import hcam as hcam_format
-from langsurf.formats import scene as scene_format
 from langsurf.formats.common import atomic_path, file_digest, provenance
 from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
