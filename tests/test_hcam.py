@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from langsurf.cli.main import app
-from langsurf.errors import LangsurfError
+from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
@@ -267,7 +267,7 @@ def test_interrupted_run_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
         return real(*args, **kwargs)
 
     monkeypatch.setattr(stage, "extract_image", crash_on_third)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Interrupted, match=f"stopped after 2 of 3 images; they are kept in {tmp_path / stage.PARTS_DIR}.*run the same command again"):
         run_extract_hcam(tmp_path, ExtractHcamConfig(max_image_size=160))
     assert not (tmp_path / "hcam.h5").exists()
     assert len(list((tmp_path / stage.PARTS_DIR).glob("*.h5"))) == 2
