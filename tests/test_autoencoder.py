@@ -15,7 +15,7 @@ from langsurf.formats.common import file_digest
 from langsurf.models.autoencoder import LangAutoencoder, loss_fn
 from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
 from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
-from tests.test_hcam import toy_scene
+from tests.scenes import toy_scene
 
 
 def test_architecture_is_langsplats() -> None:

@@ -12,7 +12,7 @@ from langsurf.models.base import LEVELS
 from langsurf.models.classic_masks import ClassicMaskGenerator
 from langsurf.models.palette import PaletteEncoder
 from langsurf.models.relevancy import iou
-from tests.test_hcam import OBJECTS, toy_image
+from tests.scenes import OBJECTS, toy_image
 
 
 @pytest.fixture(scope="module")
