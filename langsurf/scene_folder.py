@@ -12,6 +12,7 @@ Stages import what they share from here (or from `training/`), never from each o
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, TypeVar
@@ -201,11 +202,11 @@ def select_views(views: list[V], extra: list[V], spec: str, eval_split: str) -> 
 
 
 def read_hcam(
-    scene: scene_format.Scene, scene_path: Path, hcam_path: Path, maps: set[str] | None = None
+    scene: scene_format.Scene, scene_path: Path, hcam_path: Path, maps: bool | Collection[str] = True
 ) -> tuple[hcam_format.Hcam, dict[str, str]]:
     """hcam.h5 of `scene`, both checked against the image files: (hcam, {image name: sha256}).
 
-    `maps`: the image names whose segment maps to load (None: all).
+    `maps`: load every segment map (True), none (False) or those of the images named.
     """
     hcam = hcam_format.read(require(hcam_path, f"`langsurf extract-hcam {hcam_path.parent}`"), maps=maps)
     digests = scene_format.verify_image_files(scene, scene_path)

@@ -21,8 +21,8 @@ def tiny(tiny_scene: Path) -> Path:
 def test_true_gaussians_reproduce_the_photos(tiny: Path, tmp_path: Path) -> None:
     out = tmp_path / "r"
     result = run_render(RenderPaths(tiny / "scene.h5", tiny / "truth.ply", out), RenderConfig(views="all", backend="torch"))
-    assert [r["view"] for r in result.rows] == ["v00.png", "v01.png", "v02.png", "v03.png"]
-    assert [r["split"] for r in result.rows] == ["test", "train", "train", "train"]  # every 8th view held out
+    assert [r["view"] for r in result.rows] == [f"v{i:02d}.png" for i in range(6)]  # the session's tiny scene: 6 views
+    assert [r["split"] for r in result.rows] == ["test"] + ["train"] * 5  # every 8th view held out
     assert all(r["psnr"] > 40 and r["ssim"] > 0.98 for r in result.rows)  # only 8-bit rounding differs
     for kind in ("color", "depth", "normal", "compare"):
         image = cv2.imread(str(out / f"v01_{kind}.png"))
