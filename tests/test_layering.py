@@ -5,7 +5,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
 
 import langsurf
 
@@ -71,7 +70,6 @@ def test_no_stage_imports_another_stage() -> None:
     assert sideways == []
 
 
-@pytest.mark.xfail(strict=True, reason="splat's rasterize <-> backend modules cycle, removed by issue 17 point 4 (branch house-splat): drop this mark when it is merged")
 def test_no_import_cycle() -> None:
     assert find_cycle(import_graph()) is None
 

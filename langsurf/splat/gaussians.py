@@ -85,7 +85,7 @@ class Gaussians:
     def add_feature(self, name: str, values: Tensor) -> None:
         """Add (or replace) a per-Gaussian feature vector `values` [N, C]."""
         if name not in FEATURE_NAMES:
-            raise ValueError(f"unknown feature {name!r}")
+            raise LangsurfError(f"unknown Gaussian feature {name!r}: use one of {', '.join(FEATURE_NAMES)}")
         self.params[name] = nn.Parameter(values.to(self.means).clone())
 
     @staticmethod
