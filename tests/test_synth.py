@@ -312,3 +312,72 @@ def test_cli_summary_json_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFi
     assert not (tmp_path / "bad").exists()
     code, _, stderr = _cli(capsys, monkeypatch, str(tmp_path / "bad"), "--width", "8")
     assert code == 2 and "--width 8" in stderr
+
+
+# --- light and materials: presets and options -----------------------------------------------------------------
+
+
+def test_presets_easy_is_the_default_and_options_are_checked() -> None:
+    from langsurf.synth import preset_config
+
+    assert preset_config("easy") == SynthConfig() and preset_config("easy", seed=4, ambient=None) == SynthConfig(seed=4)
+    hard = preset_config("hard", views=3)
+    assert (hard.ambient, hard.sun, hard.room, hard.pattern, hard.colours, hard.views) == (0.3, 0.75, "dark", "mixed", "all", 3)
+    assert preset_config("hard", room="bright").room == "bright"
+    for kwargs, message in [({"preset": "dim"}, "--preset 'dim'"), ({"room": "red"}, "--room 'red'"), ({"pattern": "dots"}, "--pattern 'dots'"),
+                            ({"colours": "grey"}, "--colours 'grey'"), ({"ambient": 0.0, "sun": 0.0}, "--ambient 0.0 --sun 0.0")]:
+        with pytest.raises(LangsurfError, match=message):
+            preset_config(**kwargs).validate()
+
+
+def test_hard_light_a_face_turned_away_gets_a_third_to_a_half_of_the_lit_face() -> None:
+    from langsurf.synth import preset_config
+    from langsurf.synth.layout import make_layout
+    from langsurf.synth.render import Renderer
+
+    for preset, low, high in (("easy", 0.6, 0.8), ("hard", 0.28, 0.5)):
+        layout = make_layout(preset_config(preset, seed=0, views=2, width=32, height=24))
+        renderer = Renderer(layout)
+        floor = [s.kind for s in layout.surfaces].index("floor")
+        toward = layout.light * [1, 1, 0] / np.linalg.norm(layout.light[:2])  # horizontal, towards the sun
+        point = np.stack([2.0 * toward + [0, 0, 0.2]] * 3)  # past the objects on the sun's side: in full sun
+        # a box's top, its side facing the sun and the side turned away, all with the floor's albedo
+        rgb = renderer.shade_points(point, np.stack([[0, 0, 1], toward, -toward]), np.full(3, floor))
+        linear = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4).mean(axis=1)
+        assert low <= linear[2] / linear[0] < linear[2] / linear[1] <= high, preset
+
+
+def test_patterns_paint_a_second_shade_and_glossy_objects_get_highlights(tmp_path: Path) -> None:
+    from langsurf.synth import preset_config
+    from langsurf.synth.layout import make_layout
+    from langsurf.synth.texture import ValueNoise, object_albedo
+
+    noise = ValueNoise(np.random.default_rng(0))
+    lab = srgb_to_lab(COLOURS["orange"])
+    p = np.random.default_rng(1).uniform(0, 2, (4000, 3)).astype(np.float32)
+    cell = np.floor(p / 0.09).astype(int).sum(axis=1) % 2 == 1
+    plain, checker = (object_albedo(noise, p, lab, pattern, -25.0) for pattern in ("plain", "checker"))
+    y = lambda a: a @ [0.2126, 0.7152, 0.0722]  # noqa: E731
+    assert np.allclose(plain[~cell], checker[~cell]) and (y(checker[cell]) < 0.6 * y(plain[cell])).mean() > 0.95
+
+    out = tmp_path / "hard"
+    generate(out, preset_config("hard", seed=6, views=2, width=80, height=60))
+    meta = _meta(out)
+    assert meta["config"]["room"] == "dark" and meta["light"] == {**meta["light"], "ambient": 0.3, "sun": 0.75, "specular": 0.4}
+    instances = meta["instances"]
+    assert {i["pattern"] for i in instances} - {"plain"} and any(i["glossy"] for i in instances)
+    assert {"black", "white"} & set(meta["categories"])
+    assert not any(i.glossy for i in make_layout(preset_config("hard", seed=6, views=2, specular=0.0)).instances)
+
+
+def test_cli_preset_and_options(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "hard"
+    code, stdout, stderr = _cli(capsys, monkeypatch, str(out), "--views", "2", "--width", "40", "--height", "30", "--preset", "hard",
+                                "--room", "bright", "--pattern", "checker", "--json", "--quiet")
+    assert code == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    config = _meta(out)["config"]
+    assert summary["preset"] == "hard" and (config["room"], config["pattern"], config["ambient"]) == ("bright", "checker", 0.3)
+    assert all(i.endswith(" checker") for i in summary["instances"])
+    code, _, stderr = _cli(capsys, monkeypatch, str(tmp_path / "bad"), "--room", "red")
+    assert code == 2 and stderr.strip() == "error: --room 'red': must be one of light, dark, bright" and not (tmp_path / "bad").exists()

@@ -7,6 +7,13 @@ default), their height rising and falling twice around it between ~1.45 m and ~2
 centre. Images are ray cast with open3d's RaycastingScene (headless), with view-independent
 shading (albedo x (ambient + sun with hard shadows)) and supersampled anti-aliasing. The seed fixes everything.
 
+Light and materials are options of SynthConfig (ambient, sun, room, pattern, pattern_shade, specular, glossy,
+colours); two named presets (PRESETS, `--preset`): "easy", the default (soft light: a face turned from the sun
+keeps ~62% of its light; a light room; plain objects of chromatic colours), and "hard", a real room's light
+(ambient 0.3 + sun 0.75: a face turned away gets a third to a half of the lit face's light, with cast shadows; a
+dark grey room; each object plain, checkered, striped or blotched in its colour and a darker or lighter shade;
+half of them glossy with white highlights; black and white objects among the colours).
+
 World frame: z up, metres, floor at z = 0. Poses: world-to-camera, OpenCV axes (x right, y down, z forward),
 x_cam = R @ x_world + t. Pixel (i, j) covers [i, i+1] x [j, j+1] (COLMAP's convention: its centre is
 (i + 0.5, j + 0.5)); ground-truth maps are sampled at pixel centres.
@@ -41,6 +48,6 @@ Layout of OUT (N views named view_000 ... in pose order):
 
 from langsurf.synth.generate import SynthResult, generate
 from langsurf.synth.labels import rle_decode
-from langsurf.synth.layout import COLOURS, SynthConfig
+from langsurf.synth.layout import COLOURS, PRESETS, SynthConfig, preset_config
 
-__all__ = ["COLOURS", "SynthConfig", "SynthResult", "generate", "rle_decode"]
+__all__ = ["COLOURS", "PRESETS", "SynthConfig", "SynthResult", "generate", "preset_config", "rle_decode"]

@@ -20,7 +20,7 @@ from langsurf.errors import LangsurfError
 from langsurf.progress import Progress, no_progress
 from langsurf.synth.labels import view_labels
 from langsurf.synth.layout import LOOK_AT, ROOM_HALF, ROOM_HEIGHT, Instance, Layout, SynthConfig, make_layout
-from langsurf.synth.render import AMBIENT, Renderer
+from langsurf.synth.render import Renderer
 
 FORMAT = "langsurf.synth"
 FORMAT_VERSION = 1
@@ -232,7 +232,7 @@ def _scene_json(layout: Layout, names: list[str]) -> dict:
         "instances": instances,
         "room": {"extent": [[-ROOM_HALF, -ROOM_HALF, 0.0], [ROOM_HALF, ROOM_HALF, ROOM_HEIGHT]], "walls": 4, "ceiling": False},
         "scene_center": LOOK_AT.tolist(),
-        "light": {"direction": layout.light.tolist(), "ambient": AMBIENT},
+        "light": {"direction": layout.light.tolist(), "ambient": cfg.ambient, "sun": cfg.sun, "specular": cfg.specular},
         "camera": {"model": "PINHOLE", "width": cfg.width, "height": cfg.height,
                    "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])},
         "views": views,

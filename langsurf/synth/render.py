@@ -1,7 +1,8 @@
 """Ray casting of a layout with open3d's RaycastingScene (headless): colour, z-depth, normals, instances.
 
-Shading is view-independent (albedo x (ambient + diffuse sun with hard shadows)), so a Gaussian fit without
-view-dependent colour can reproduce the images exactly. Pixel (i, j) covers [i, i+1] x [j, j+1] in COLMAP's
+Shading is albedo x (ambient + sun x cos(normal, light), the sun's part zero in cast shadows), view-independent,
+so a Gaussian fit without view-dependent colour can reproduce the images exactly; with `specular` > 0, glossy
+objects also get white Blinn-Phong highlights where the sun reaches them, which depend on the view. Pixel (i, j) covers [i, i+1] x [j, j+1] in COLMAP's
 convention; colour averages `supersample`^2 rays spread over the pixel, ground truth uses the centre ray.
 """
 
@@ -12,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from langsurf.synth.layout import Layout
+from langsurf.synth.layout import PATTERN_SIZE, Layout
 from langsurf.synth.texture import ValueNoise, floor_albedo, object_albedo, srgb_to_lab, wall_albedo
 
-AMBIENT = 0.62  # share of the light that reaches shadowed and back-facing surfaces
+SHININESS = 40.0  # Blinn-Phong exponent of the highlights
 _SHADOW_OFFSET = 1e-3  # metres along the normal before a shadow ray starts (avoids self-hits)
 
 
@@ -118,10 +119,11 @@ class Renderer:
     def shade_rays(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Rays from one origin -> sRGB [N, 3] in [0, 1]; misses are black."""
         hit = self._cast(origin, dirs)
-        return self.shade_points(hit["points"], hit["normal"], hit["surface"])
+        return self.shade_points(hit["points"], hit["normal"], hit["surface"], view=origin)
 
-    def shade_points(self, points: np.ndarray, normals: np.ndarray, surface: np.ndarray) -> np.ndarray:
-        """Surface points [N, 3] with unit normals [N, 3] (facing the viewer) on surfaces [N] -> sRGB [N, 3]."""
+    def shade_points(self, points: np.ndarray, normals: np.ndarray, surface: np.ndarray, view: np.ndarray | None = None) -> np.ndarray:
+        """Surface points [N, 3] with unit normals [N, 3] (facing the viewer) on surfaces [N] -> sRGB [N, 3];
+        `view` [3], the eye, adds the specular highlights (None: the view-independent colour)."""
         albedo = np.zeros((len(points), 3), np.float32)  # linear RGB
         lay = self.layout
         points32 = points.astype(np.float32)  # texture coordinates: float32 is precise enough and faster
@@ -131,7 +133,8 @@ class Renderer:
                 continue
             p, shift = points32[m], self._offsets[s].astype(np.float32)
             if surf.instance >= 0:
-                albedo[m] = object_albedo(self._noise, p + shift, self._object_lab[surf.instance])
+                inst = lay.instances[surf.instance]
+                albedo[m] = object_albedo(self._noise, p + shift, self._object_lab[surf.instance], inst.pattern, inst.pattern_shade, PATTERN_SIZE)
             elif surf.kind == "floor":
                 albedo[m] = floor_albedo(self._noise, p[:, :2], surf.lab, tile=0.5)
             else:
@@ -141,9 +144,23 @@ class Renderer:
         rays = np.concatenate([points[front] + _SHADOW_OFFSET * normals[front], np.broadcast_to(lay.light, (front.sum(), 3))], axis=1)
         occluded = self._scene.test_occlusions(o3d.core.Tensor(rays.astype(np.float32))).numpy()
         lit[np.flatnonzero(front)[occluded]] = 0.0
-        shade = AMBIENT + (1.0 - AMBIENT) * lit
+        shade = lay.config.ambient + lay.config.sun * lit
         linear = albedo * shade[:, None].astype(np.float32)
+        if view is not None and lay.config.specular > 0:
+            linear += lay.config.specular * self._highlight(points, normals, surface, view, lit > 0)[:, None]
         return np.where((surface >= 0)[:, None], _linear_to_srgb(linear), 0.0)
+
+
+    def _highlight(self, points: np.ndarray, normals: np.ndarray, surface: np.ndarray, view: np.ndarray, sunlit: np.ndarray) -> np.ndarray:
+        """[N] Blinn-Phong highlight cos(normal, half vector)^SHININESS on sunlit points of glossy objects."""
+        glossy = np.array([s.instance >= 0 and self.layout.instances[s.instance].glossy for s in self.layout.surfaces] + [False])
+        on = sunlit & glossy[surface]
+        out = np.zeros(len(points), np.float32)
+        eye = view - points[on]
+        half = eye / np.linalg.norm(eye, axis=1, keepdims=True) + self.layout.light
+        half /= np.linalg.norm(half, axis=1, keepdims=True)
+        out[on] = np.clip(np.sum(normals[on] * half, axis=1), 0.0, None) ** SHININESS
+        return out
 
 
 def _linear_to_srgb(c: np.ndarray) -> np.ndarray:

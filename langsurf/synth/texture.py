@@ -99,10 +99,18 @@ def srgb_to_lab(rgb: tuple[int, int, int]) -> np.ndarray:
     return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
 
 
-def object_albedo(noise: ValueNoise, p: np.ndarray, lab: np.ndarray) -> np.ndarray:
+def object_albedo(noise: ValueNoise, p: np.ndarray, lab: np.ndarray, pattern: str = "plain", shade: float = 0.0, size: float = 0.09) -> np.ndarray:
     """Linear albedo [N, 3] of an object of CIELAB base colour lab [3] at (offset) points p [N, 3]:
-    multi-scale blotches and darker speckles, lightness only (about -22..+10 L*)."""
+    multi-scale blotches and darker speckles, lightness only (about -22..+10 L*), and a pattern painted in a
+    second shade (L* + `shade`, same a*, b*): "checker" (solid cubes of side `size`), "stripes" (horizontal
+    bands `size` wide), "blotches" (noise blobs of about `size`) or "plain" (none)."""
     L = lab[0] + 10.0 * noise.fbm(p, 3.0, 4) - 10.0 * spots(noise, p, 11.0, 0.3) - 7.0 * spots(noise, p + 5.3, 18.0, 0.3)
+    if pattern == "checker":
+        L = L + shade * (np.floor(p / size).astype(np.int64).sum(axis=1) % 2)
+    elif pattern == "stripes":
+        L = L + shade * (np.floor(p[:, 2] / size).astype(np.int64) % 2)
+    elif pattern == "blotches":
+        L = L + shade * spots(noise, p + 2.9, 1.0 / size, 0.45)
     return lab_to_linear(L, lab)
 
 
