@@ -97,3 +97,38 @@ def test_large_images_are_encoded_at_max_size(enc: PaletteEncoder) -> None:
     f = enc.encode_image(img)
     assert f.shape == (enc.dim, 300, 400)  # longest side max_size = 400; extract-hcam upsamples
     assert _top(enc, f[:, 150, 100]) == "red" and _top(enc, f[:, 150, 300]) == "blue"
+
+
+def _scene(floor_rgb: tuple[int, int, int], patches: dict[str, tuple[tuple[int, int, int], float]], seed: int = 0) -> np.ndarray:
+    """A 60 x (20 * patches) image: a noise-textured floor of `floor_rgb` in full light, and per patch a 20x20
+    square (rows 20-40) of an sRGB colour under a linear-light factor."""
+    rng = np.random.default_rng(seed)
+    w = 20 * len(patches) + 20
+    img = (np.asarray(floor_rgb, np.float64) * (1 + rng.normal(0, 0.08, (60, w, 1)))).clip(0, 255)
+    for k, (rgb, shade) in enumerate(patches.values()):
+        img[20:40, 10 + 20 * k : 30 + 20 * k] = _linear_shade(rgb, shade)
+    return img.astype(np.uint8)
+
+
+@pytest.mark.parametrize("name", ["red", "orange", "yellow", "green", "blue", "purple", "cyan", "pink"])
+def test_one_colour_under_three_shading_levels_gets_one_name(enc: PaletteEncoder, name: str) -> None:
+    """A box whose lit top, side and shadowed face get 1, 0.4 and 0.2 of the light, on a dark grey floor: every
+    face gets the box's name (the former model called shaded yellow olive, shaded orange and red brown)."""
+    rgb = {"red": (215, 35, 35), "orange": (245, 135, 25), "yellow": (240, 215, 45), "green": (45, 165, 60),
+           "blue": (40, 75, 215), "purple": (135, 55, 175), "cyan": (45, 200, 215), "pink": (240, 140, 190)}[name]
+    img = _scene((75, 75, 75), {f"{name} {s}": (rgb, s) for s in (1.0, 0.4, 0.2)})
+    f = enc.encode_image(img)
+    assert [_top(enc, f[:, 30, 20 + 20 * k]) for k in range(3)] == [name] * 3
+
+
+def test_black_white_and_grey_are_relative_to_the_scene(enc: PaletteEncoder) -> None:
+    """In a dark grey room a black object is the one darker than the floor, and a white object's shadowed face
+    (0.3 of the light) is still white; in a light room the floor is not black."""
+    dark = _scene((70, 70, 72), {"black": ((28, 28, 30), 1.0), "white": ((235, 235, 232), 1.0), "white shadow": ((235, 235, 232), 0.3)})
+    f = enc.encode_image(dark)
+    assert [_top(enc, f[:, 30, x]) for x in (20, 40, 60)] == ["black", "white", "white"]
+    assert _top(enc, f[:, 5, 40]) == "grey"
+    light = _scene((200, 198, 195), {"black": ((28, 28, 30), 0.62), "grey": ((128, 128, 128), 1.0)})
+    f = enc.encode_image(light)
+    assert [_top(enc, f[:, 30, x]) for x in (20, 40)] == ["black", "grey"]
+    assert _top(enc, f[:, 5, 40]) in ("grey", "white")
