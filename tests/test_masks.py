@@ -84,6 +84,33 @@ def test_l_keeps_an_object_whole_when_another_hides_its_middle() -> None:
         assert max(iou(m, gt == k) for m in masks) >= 0.85
 
 
+def test_a_checkered_object_is_one_l_mask() -> None:
+    """A box painted in 12-pixel checkers of orange and a shade 25 L* darker, its left face in full light and its
+    right face at 0.4, on the textured floor: one l mask covers it (mean colours of the squares and faces are
+    far apart; their names agree). Without the name merge l splits it."""
+    from skimage.color import lab2rgb, rgb2lab
+
+    orange = np.array([245, 135, 25])
+    lab = rgb2lab(orange[None, None] / 255.0)[0, 0]
+    dark = np.round(255 * lab2rgb(np.array([[[lab[0] - 25, lab[1], lab[2]]]]))[0, 0]).astype(int)
+    img, gt = _boxes_on_floor(3, [(slice(60, 180), slice(90, 230), (0, 0, 0), 1.0)])
+    ys, xs = np.mgrid[60:180, 90:230]
+    squares = np.where((((ys // 12) + (xs // 12)) % 2 == 0)[..., None], orange, dark) / 255.0
+    shade = np.where(xs < 160, 1.0, 0.4)[..., None]
+    img[60:180, 90:230] = np.round(255 * ((squares**2.2) * shade) ** (1 / 2.2))
+    obj = gt == 0
+    best = max(iou(m, obj) for m in ClassicMaskGenerator().generate(img)["l"])
+    assert best >= 0.9
+    assert max(iou(m, obj) for m in ClassicMaskGenerator(merge_names=False).generate(img)["l"]) < best
+
+
+def test_a_black_object_on_a_dark_floor_is_its_own_l_mask() -> None:
+    img, gt = _boxes_on_floor(4, [(slice(80, 160), slice(120, 200), (28, 28, 30), 1.0)])
+    img = (img.astype(np.float64) * 0.45).astype(np.uint8)  # a dark grey floor; the box darker still
+    assert max(iou(m, gt == 0) for m in ClassicMaskGenerator().generate(img)["l"]) >= 0.9
+    assert max(iou(m, gt == 0) for m in ClassicMaskGenerator(merge_names=False).generate(img)["l"]) < 0.9
+
+
 def test_min_area_drops_small_regions() -> None:
     img, _ = toy_image(0)
     gen = ClassicMaskGenerator(min_area=0.01)

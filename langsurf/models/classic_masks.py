@@ -28,6 +28,7 @@ from skimage.morphology import convex_hull_image, h_maxima
 from skimage.segmentation import felzenszwalb, watershed
 
 from langsurf.models.base import fit_within
+from langsurf.models.palette import PaletteEncoder, linear_image, scene_reference
 
 # Splitting l regions; hull deficiency = area of a region's convex hull that the region does not cover:
 SPLIT_AREA = (0.003, 0.2)  # only regions of this share of the image are tried; larger ones are background
@@ -36,6 +37,7 @@ SPLIT_CONVEX = 0.1  # a region (or a union of parts) whose deficiency is below t
 SPLIT_DEPTH = 2.0  # concavities of a region's outline at least this deep (pixels) are ends of candidate cuts
 SPLIT_GAIN = 0.5  # the parts' total hull deficiency must be at most this share of the region's
 SPLIT_OCCLUDED = 0.5  # at most this share of the region's hull deficiency may lie on other object-sized regions
+NAME_AGREE = 0.5  # adjacent m regions whose mean colours give one chromatic name this share or more join in l
 
 
 class ClassicMaskGenerator:
@@ -48,14 +50,16 @@ class ClassicMaskGenerator:
         merge_m: float = 8.0,
         merge_l: float = 20.0,
         lightness_weight: float = 0.5,
+        merge_names: bool = True,
         split_l: bool = True,
         min_area: float = 0.0005,
         max_size: int = 400,
     ) -> None:
         """scale, sigma: Felzenszwalb's parameters at 320x240 on CIELAB / 100 (scale grows with the image area);
         merge_m, merge_l: CIELAB distances between adjacent region means below which they merge;
-        lightness_weight: weight of L* in segmentation and in that distance; split_l: split l regions that are
-        two convex blobs; min_area: smallest mask kept, as a fraction of the image;
+        lightness_weight: weight of L* in segmentation and in that distance; merge_names: before that merge, join
+        adjacent m regions that the palette names the same chromatic colour (a checkered or striped object, a
+        lit and a shaded face); split_l: split l regions that are two convex blobs; min_area: smallest mask kept, as a fraction of the image;
         max_size: larger images are segmented downscaled to this longest side and the labels scaled back up
         (nearest), which keeps the time per image about constant (~0.15 s)."""
         self.name = "classic"
@@ -64,14 +68,16 @@ class ClassicMaskGenerator:
         self.merge_m = merge_m
         self.merge_l = merge_l
         self.lightness_weight = lightness_weight
+        self.merge_names = merge_names
         self.split_l = split_l
+        self._palette = PaletteEncoder()
         self.min_area = min_area
         self.max_size = max_size
 
     def options(self) -> dict[str, float | bool]:
         return {
             "scale": self.scale, "sigma": self.sigma, "merge_m": self.merge_m, "merge_l": self.merge_l,
-            "lightness_weight": self.lightness_weight, "split_l": self.split_l, "min_area": self.min_area,
+            "lightness_weight": self.lightness_weight, "merge_names": self.merge_names, "split_l": self.split_l, "min_area": self.min_area,
             "max_size": self.max_size,
         }
 
@@ -94,8 +100,14 @@ class ClassicMaskGenerator:
         lab[..., 0] *= self.lightness_weight
         s = felzenszwalb(lab / 100.0, scale=scale, sigma=self.sigma, min_size=min_size)
         smooth = gaussian_filter(lab, sigma=(1, 1, 0))
-        m = _merge(smooth, s, self.merge_m)
-        l = _merge(smooth, m, self.merge_l)
+        if self.merge_names:
+            linear = linear_image(image)
+            namer = _LightnessNamer(self._palette, scene_reference(linear))
+            m = _merge(smooth, s, self.merge_m, linear, namer)
+            l = _merge(smooth, _join_named(m, linear, namer), self.merge_l, linear, namer)
+        else:
+            m = _merge(smooth, s, self.merge_m)
+            l = _merge(smooth, m, self.merge_l)
         if self.split_l:
             l = _split_blobs(l, int(SPLIT_AREA[0] * h * w), int(SPLIT_AREA[1] * h * w))
         if (h, w) == (full_h, full_w):
@@ -105,14 +117,75 @@ class ClassicMaskGenerator:
         return {level: labels[rows][:, cols] for level, labels in (("s", s), ("m", m), ("l", l))}
 
 
-def _merge(lab: np.ndarray, labels: np.ndarray, threshold: float) -> np.ndarray:
-    """Hierarchically merge adjacent regions whose mean colours are closer than `threshold`."""
+def _merge(
+    lab: np.ndarray,  # [H, W, 3] weighted CIELAB
+    labels: np.ndarray,  # [H, W] int
+    threshold: float,
+    linear: np.ndarray | None = None,  # [H, W, 3] linear RGB, for `namer`
+    namer: _LightnessNamer | None = None,
+) -> np.ndarray:
+    """Hierarchically merge adjacent regions whose mean colours are closer than `threshold`; with `namer`, never
+    a region named black or white with one named otherwise (their mean colours can be close in a dark room)."""
     labels = np.unique(labels, return_inverse=True)[1].reshape(labels.shape)  # ids 0..R-1
     merged = graph.merge_hierarchical(
-        labels, _rag(lab, labels), thresh=threshold, rag_copy=False, in_place_merge=True,
-        merge_func=_merge_mean_color, weight_func=_weight_mean_color,
+        labels, _rag(lab, labels, linear, namer), thresh=threshold, rag_copy=False, in_place_merge=True,
+        merge_func=lambda g, src, dst: _merge_mean_color(g, src, dst, namer), weight_func=_weight_mean_color,
     )
     return merged
+
+
+class _LightnessNamer:
+    """Region mean colours -> the name id of black or white where the palette is sure of it (NAME_AGREE), else
+    -1 (any other name). Black and white are told from grey by lightness relative to the scene, which mean
+    colour distances, half-weighted on lightness, do not see."""
+
+    def __init__(self, palette: PaletteEncoder, reference: float) -> None:
+        self.palette, self.reference = palette, reference
+        self.neutral = np.array([palette.names.index("black"), palette.names.index("white")])
+
+    def __call__(self, mean_linear: np.ndarray) -> np.ndarray:  # [R, 3] -> [R] int
+        p = self.palette.assign(mean_linear, self.reference)
+        top = p.argmax(axis=1)
+        return np.where(np.isin(top, self.neutral) & (p.max(axis=1) >= NAME_AGREE), top, -1)
+
+    def names(self, mean_linear: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[R, 3] -> the top name [R] and whether it is sure and chromatic or black or white [R] bool."""
+        p = self.palette.assign(mean_linear, self.reference)
+        top = p.argmax(axis=1)
+        return top, (p.max(axis=1) >= NAME_AGREE) & (top != self.palette.names.index("grey"))
+
+
+def _join_named(labels: np.ndarray, linear: np.ndarray, namer: _LightnessNamer) -> np.ndarray:
+    """labels [H, W] int -> ids 0..R'-1: adjacent regions whose mean colours (linear [H, W, 3]) get the same
+    name, not grey, with a share of at least NAME_AGREE each are joined (union-find over the adjacent pairs).
+
+    Mean colours that are close (what `_merge` joins) miss the two shades of a pattern and a lit and a shaded
+    face; their names agree, since the palette names chroma and allows for shading. Grey is not joined this
+    way: it is the name of most of a room.
+    """
+    labels = np.unique(labels, return_inverse=True)[1].reshape(labels.shape)
+    n = int(labels.max()) + 1
+    top, named = namer.names(_region_means(linear, labels, n))
+    parent = np.arange(n)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in _adjacent_pairs(labels).tolist():
+        if named[a] and named[b] and top[a] == top[b]:
+            parent[root(a)] = root(b)
+    roots = np.array([root(i) for i in range(n)])
+    return np.unique(roots, return_inverse=True)[1][labels]
+
+
+def _region_means(values: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """values [H, W, C], labels [H, W] ids 0..n-1 -> [n, C] mean per region."""
+    flat = labels.ravel()
+    count = np.bincount(flat, minlength=n).astype(np.float64)
+    return np.stack([np.bincount(flat, weights=values[..., c].ravel(), minlength=n) for c in range(values.shape[2])], axis=1) / count[:, None]
 
 
 def _adjacent_pairs(labels: np.ndarray) -> np.ndarray:
@@ -127,8 +200,9 @@ def _adjacent_pairs(labels: np.ndarray) -> np.ndarray:
     return np.stack([keys // n, keys % n], axis=1)
 
 
-def _rag(lab: np.ndarray, labels: np.ndarray) -> graph.RAG:
-    """The region adjacency graph of `labels` (ids 0..R-1) with mean colours, built with numpy.
+def _rag(lab: np.ndarray, labels: np.ndarray, linear: np.ndarray | None = None, namer: _LightnessNamer | None = None) -> graph.RAG:
+    """The region adjacency graph of `labels` (ids 0..R-1) with mean colours, built with numpy; with `namer`,
+    nodes also hold their linear colour total and black / white name (`_LightnessNamer`).
 
     Same node and edge attributes as skimage.graph.rag_mean_color(mode="distance"), which walks the pixels
     in Python and takes ~0.3 s at 320x240.
@@ -137,27 +211,39 @@ def _rag(lab: np.ndarray, labels: np.ndarray) -> graph.RAG:
     flat = labels.ravel()
     count = np.bincount(flat, minlength=n).astype(np.float64)
     total = np.stack([np.bincount(flat, weights=lab[..., c].ravel(), minlength=n) for c in range(3)], axis=1)
+    named = namer is not None and linear is not None
+    if named:
+        total_linear = _region_means(linear, labels, n) * count[:, None]
+        name = namer(total_linear / count[:, None])
     pairs = _adjacent_pairs(labels)
     rag = graph.RAG()
     for i in range(n):
-        rag.add_node(i, labels=[i], **{"pixel count": count[i], "total color": total[i].copy(), "mean color": total[i] / count[i]})
+        extra = {"total linear": total_linear[i].copy(), "name": int(name[i])} if named else {"name": -1}
+        rag.add_node(i, labels=[i], **{"pixel count": count[i], "total color": total[i].copy(), "mean color": total[i] / count[i]}, **extra)
     mean = total / count[:, None]
     weights = np.linalg.norm(mean[pairs[:, 0]] - mean[pairs[:, 1]], axis=1)
+    if named:
+        weights = np.where(name[pairs[:, 0]] == name[pairs[:, 1]], weights, np.inf)
     for (a, b), wgt in zip(pairs.tolist(), weights.tolist()):
         rag.add_edge(a, b, weight=wgt)
     return rag
 
 
 def _weight_mean_color(rag: graph.RAG, src: int, dst: int, n: int) -> dict[str, float]:
-    diff = rag.nodes[dst]["mean color"] - rag.nodes[n]["mean color"]
-    return {"weight": float(np.linalg.norm(diff))}
+    a, b = rag.nodes[dst], rag.nodes[n]
+    if a["name"] != b["name"]:
+        return {"weight": np.inf}
+    return {"weight": float(np.linalg.norm(a["mean color"] - b["mean color"]))}
 
 
-def _merge_mean_color(rag: graph.RAG, src: int, dst: int) -> None:
+def _merge_mean_color(rag: graph.RAG, src: int, dst: int, namer: _LightnessNamer | None = None) -> None:
     node = rag.nodes[dst]
     node["total color"] += rag.nodes[src]["total color"]
     node["pixel count"] += rag.nodes[src]["pixel count"]
     node["mean color"] = node["total color"] / node["pixel count"]
+    if namer is not None:
+        node["total linear"] += rag.nodes[src]["total linear"]
+        node["name"] = int(namer(node["total linear"][None] / node["pixel count"])[0])
 
 
 def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
