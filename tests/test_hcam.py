@@ -145,6 +145,23 @@ def test_predict_mask_picks_level_and_thresholds() -> None:
     assert rel.normalise(np.array([2.0, 4.0, 3.0])).tolist() == [0.0, 1.0, 0.5]
 
 
+def test_level_rules_coarsest_and_langsplat_max() -> None:
+    """A whole object at l (relevancy 0.97) against one pure stripe of it at s (0.999): LangSplat's rule takes the
+    stripe, "coarsest" the object; on CLIP-like maps (0.5 background, 0.66 against 0.60) both keep the best."""
+    obj = np.zeros((30, 30), bool)
+    obj[5:25, 5:25] = True
+    stripe = np.zeros_like(obj)
+    stripe[5:9, 5:25] = True
+    palette_like = {"s": np.where(stripe, 0.999, 0.1), "m": np.where(stripe, 0.99, 0.1), "l": np.where(obj, 0.97, 0.1)}
+    assert rel.predict_mask(palette_like, smooth_size=1, rule="max")[1] == "s"
+    mask, level = rel.predict_mask(palette_like, smooth_size=1)
+    assert level == "l" and rel.iou(mask, obj) == 1.0
+    clip_like = {"s": np.where(stripe, 0.66, 0.5), "l": np.where(obj, 0.60, 0.5)}
+    assert rel.predict_mask(clip_like, smooth_size=1)[1] == "s" == rel.predict_mask(clip_like, smooth_size=1, rule="max")[1]
+    with pytest.raises(ValueError, match="unknown level rule"):
+        rel.choose_level(palette_like, rule="best")
+
+
 def test_localisation_hit() -> None:
     m = np.zeros((40, 40))
     m[30:36, 2:8] = 1.0

@@ -85,8 +85,10 @@ def test_fixed_level_and_test_views(scene: Path, tmp_path: Path) -> None:
     # a rerun into the folder of an earlier query replaces its outputs: the view-0 PNGs of the first run go
     names = sorted(p.name for p in (tmp_path / "q").iterdir())
     assert names == sorted(["query.csv", "query.json"] + [f"view_00{i}_{k}.png" for i in (1, 2) for k in ("heatmap", "mask", "overlay")])
-    with pytest.raises(LangsurfError, match="--level 'x'"):
+    with pytest.raises(LangsurfError, match="--level 'x': must be auto, max, s, m, l"):
         run_query(paths, QueryConfig(text="red", level="x"))
+    langsplat = run_query(paths, QueryConfig(text=_categories(scene)[0], level="max", force=True))  # LangSplat's rule
+    assert langsplat.rows[0]["level"] in ("s", "m", "l")
     with pytest.raises(LangsurfError, match="--views: '9' is neither"):
         run_query(paths, QueryConfig(text="red", views="9"))
 

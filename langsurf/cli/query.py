@@ -18,7 +18,7 @@ def query(
     heatmaps: Annotated[Path, typer.Option("--heatmaps", help="Folder for the heatmap, mask and overlay PNGs per view and query.csv / query.json.")] = Path("heatmaps"),
     out: Annotated[Optional[Path], typer.Option("--out", help="PLY point cloud of the 3D answer: needs `langsurf train --stage 2`, not in this version yet.")] = None,
     views: Annotated[str, typer.Option("--views", help="test (every 8th image), train, all, or comma-separated image indices or names.")] = "test",
-    level: Annotated[str, typer.Option("--level", help="Mask level: auto (per view, the one with the highest relevancy, as LangSplat's mIoU), s, m or l.")] = "auto",
+    level: Annotated[str, typer.Option("--level", help="Mask level: auto (per view, the coarsest level whose relevancy is about the highest), max (the highest, LangSplat's rule, made for CLIP), s, m or l.")] = "auto",
     threshold: Annotated[float, typer.Option("--threshold", help="Mask threshold on the min-max normalised relevancy.")] = THRESHOLD,
     scene: Annotated[Optional[Path], typer.Option("--scene", help="scene.h5 with the views (default DATA/scene.h5).")] = None,
     hcam: Annotated[Optional[Path], typer.Option("--hcam", help="hcam.h5 with the segment features (default DATA/hcam.h5).")] = None,

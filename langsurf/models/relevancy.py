@@ -3,8 +3,8 @@
 relevancy(f, q) = min over canonical negatives n of softmax(10 [cos(f, q), cos(f, n)])[0]
                 = min_n sigmoid(10 (cos(f, q) - cos(f, n)))
 2D segmentation (LangSplat's evaluation): per level, smooth the relevancy map (mean of it and its box
-filter), the level whose smoothed map has the highest maximum answers the prompt; its map is min-max
-normalised and thresholded at 0.4. Localisation (LERF): the argmax of the box-filtered map must fall inside a
+filter), one level answers the prompt (choose_level: LangSplat's rule, the highest maximum, or by default the
+coarsest level about as sure as that one); its map is min-max normalised and thresholded at 0.4. Localisation (LERF): the argmax of the box-filtered map must fall inside a
 ground-truth box of the prompt.
 """
 
@@ -21,6 +21,8 @@ CANONICAL_NEGATIVES = ("object", "things", "stuff", "texture")
 TEMPERATURE = 10.0
 THRESHOLD = 0.4
 SMOOTH_SIZE = 5  # box filter side in pixels of hcam.h5's maps (bench/hcam.py's mIoU uses it)
+LEVEL_RULES = ("coarsest", "max")  # see choose_level; "max" is LangSplat's
+LEVEL_MARGIN = 0.1
 
 
 def negative_embeddings(encoder: DenseEncoder) -> np.ndarray:
@@ -78,23 +80,49 @@ def normalise(relevancy_map: np.ndarray) -> np.ndarray:
     return (relevancy_map - lo) / (hi - lo)
 
 
+def choose_level(
+    smoothed: Mapping[str, np.ndarray],  # level -> [H, W] smoothed relevancy, levels ordered finest to coarsest
+    rule: str = "coarsest",
+    margin: float = LEVEL_MARGIN,
+) -> str:
+    """The level that answers a prompt, by one of LEVEL_RULES:
+
+    "max" (LangSplat): the level whose smoothed map has the highest maximum. With CLIP a whole object scores
+    higher than a crop of it; with a colour model every pure-colour fragment scores as high as the whole object,
+    and the s level, which has the purest fragments, wins (a patterned object answered by one stripe).
+    "coarsest": the coarsest level whose maximum is within `margin` of the highest, as a share of that best
+    map's contrast (maximum - median), so the same rule fits relevancies near 1 (palette) and CLIP's narrow
+    0.5-0.7 range: a level that is about as sure as the best is preferred for being more whole.
+    """
+    peak = {level: float(m.max()) for level, m in smoothed.items()}
+    best = max(peak, key=peak.get)
+    if rule == "max":
+        return best
+    if rule != "coarsest":
+        raise ValueError(f"unknown level rule {rule!r}; expected one of {LEVEL_RULES}")
+    tolerance = margin * (peak[best] - float(np.median(smoothed[best])))
+    return [level for level in smoothed if peak[level] >= peak[best] - tolerance][-1]
+
+
 def best_level(
-    maps: Mapping[str, np.ndarray],  # level -> [H, W] relevancy
+    maps: Mapping[str, np.ndarray],  # level -> [H, W] relevancy, levels ordered finest to coarsest
     smooth_size: int,
+    rule: str = "coarsest",
 ) -> tuple[str, np.ndarray]:
-    """The level whose smoothed map has the highest maximum, and that map min-max normalised [H, W] in [0, 1]."""
+    """The level chosen by `rule` (choose_level), and its smoothed map min-max normalised [H, W] in [0, 1]."""
     smoothed = {level: smooth(m, smooth_size) for level, m in maps.items()}
-    level = max(smoothed, key=lambda k: float(smoothed[k].max()))
+    level = choose_level(smoothed, rule)
     return level, normalise(smoothed[level])
 
 
 def predict_mask(
-    maps: Mapping[str, np.ndarray],  # level -> [H, W] relevancy
+    maps: Mapping[str, np.ndarray],  # level -> [H, W] relevancy, levels ordered finest to coarsest
     smooth_size: int,
     threshold: float = THRESHOLD,
+    rule: str = "coarsest",
 ) -> tuple[np.ndarray, str]:
-    """The prompt's predicted mask [H, W] bool and the level chosen (highest maximum smoothed relevancy)."""
-    level, normalised = best_level(maps, smooth_size)
+    """The prompt's predicted mask [H, W] bool and the level chosen by `rule` (choose_level)."""
+    level, normalised = best_level(maps, smooth_size, rule)
     return normalised > threshold, level
 
 

@@ -2,7 +2,8 @@
 
 Per view and level s, m, l: the LERF/LangSplat relevancy of each segment's feature to the text, painted into
 the level's segment map. The answer is LangSplat's 2D protocol: the level whose smoothed map has the highest
-maximum (`level="auto"`, or the level asked for), its smoothed map min-max normalised, thresholded at 0.4.
+maximum (`level="max"`), or by default (`"auto"`) the coarsest level about as sure as that one
+(relevancy.choose_level), or the level asked for; its smoothed map min-max normalised, thresholded at 0.4.
 The min-max normalisation always finds a region: `max_relevancy` (<= 0.5: no segment is closer to the text
 than to the canonical negatives) says whether the text is there at all.
 
@@ -58,7 +59,7 @@ class QueryPaths:
 class QueryConfig:
     text: str
     views: str = "test"  # test | train | all | comma-separated indices or image names of scene.h5
-    level: str = "auto"  # auto (highest max relevancy per view) | s | m | l
+    level: str = "auto"  # auto (per view, relevancy.choose_level's "coarsest" rule) | max (LangSplat's rule) | s | m | l
     threshold: float = rel.THRESHOLD  # on the min-max normalised smoothed relevancy
     smooth_size: int = rel.SMOOTH_SIZE  # box filter side in map pixels
     force: bool = False  # write into a folder that holds other files
@@ -96,8 +97,8 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         )
     if not config.text.strip():
         raise LangsurfError('--text is empty; give what to look for, e.g. --text "red"')
-    if config.level not in ("auto", *LEVELS):
-        raise LangsurfError(f"--level {config.level!r}: must be auto, {', '.join(LEVELS)}")
+    if config.level not in ("auto", "max", *LEVELS):
+        raise LangsurfError(f"--level {config.level!r}: must be auto, max, {', '.join(LEVELS)}")
     if not 0.0 < config.threshold < 1.0:
         raise LangsurfError(f"--threshold {config.threshold}: must be between 0 and 1 (of the normalised relevancy)")
     if not paths.scene.is_file():
@@ -130,7 +131,8 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     for k, (split, view) in enumerate(selected):
         img = hcam.image(view.name)
         maps = rel.level_maps(img.seg, img.features, query, negatives)  # level -> [H, W]
-        level, heat = rel.best_level(maps if config.level == "auto" else {config.level: maps[config.level]}, config.smooth_size)
+        chosen = maps if config.level in ("auto", "max") else {config.level: maps[config.level]}
+        level, heat = rel.best_level(chosen, config.smooth_size, "max" if config.level == "max" else "coarsest")
         mask = heat > config.threshold  # [H, W] bool
         photo = load_image(scene.image_path(data, index[view.name]), max_image_size)
         if photo.shape[:2] != heat.shape:
