@@ -14,7 +14,7 @@ from langsurf.models.base import DenseEncoder, MaskGenerator
 
 # (kind, spec, description), printed by `langsurf models`
 BACKENDS: list[tuple[str, str, str]] = [
-    ("encoder", "palette", "built in, no weights: soft assignment over named colours in CIELAB; answers colour words only"),
+    ("encoder", "palette", "built in, no weights: soft assignment over named colours by chroma (shading-tolerant); answers colour words only"),
     ("encoder", "onnx:DIR", "CLIP via ONNX Runtime: DIR holds vision.onnx, text.onnx and the tokenizer (`langsurf models export clip`)"),
     ("encoder", "transformers:DIR_OR_ID", "CLIP via the optional `transformers` package, from a local folder or a hub id"),
     ("masks", "classic", "built in, no weights: Felzenszwalb regions merged by colour into s/m/l (scikit-image)"),
