@@ -111,6 +111,30 @@ def test_a_black_object_on_a_dark_floor_is_its_own_l_mask() -> None:
     assert max(iou(m, gt == 0) for m in ClassicMaskGenerator(merge_names=False).generate(img)["l"]) < 0.9
 
 
+def test_small_dark_spots_of_a_dark_floor_stay_with_the_floor(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Spots as dark as black paint but smaller than NAME_MIN_AREA of the image join the floor's l mask; a black
+    box of object size stays apart."""
+    from langsurf.models import classic_masks
+
+    img, gt = _boxes_on_floor(5, [(slice(80, 160), slice(120, 200), (28, 28, 30), 1.0)])
+    img = (img.astype(np.float64) * 0.45).astype(np.uint8)
+    spots = np.zeros(gt.shape, bool)
+    for y, x in [(20, 30), (30, 250), (190, 40), (200, 260), (120, 60), (110, 270)]:
+        spots[y : y + 12, x : x + 12] = True
+    img[spots] = 12
+    floor = (gt < 0) & ~spots
+
+    def floor_mask_takes_the_spots() -> bool:
+        masks = ClassicMaskGenerator().generate(img)["l"]
+        room = max(masks, key=lambda m: (m & floor).sum())
+        assert max(iou(m, gt == 0) for m in masks) >= 0.9
+        return (room & spots).sum() >= 0.9 * spots.sum()
+
+    assert floor_mask_takes_the_spots()
+    monkeypatch.setattr(classic_masks, "NAME_MIN_AREA", 0.0)
+    assert not floor_mask_takes_the_spots()
+
+
 def test_min_area_drops_small_regions() -> None:
     img, _ = toy_image(0)
     gen = ClassicMaskGenerator(min_area=0.01)

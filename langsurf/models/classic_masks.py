@@ -38,6 +38,8 @@ SPLIT_DEPTH = 2.0  # concavities of a region's outline at least this deep (pixel
 SPLIT_GAIN = 0.5  # the parts' total hull deficiency must be at most this share of the region's
 SPLIT_OCCLUDED = 0.5  # at most this share of the region's hull deficiency may lie on other object-sized regions
 NAME_AGREE = 0.5  # adjacent m regions whose mean colours give one chromatic name this share or more join in l
+NAME_MIN_AREA = 0.008  # regions under this share of the image are not kept apart by their black / white name
+ANY_NAME = -2
 
 
 class ClassicMaskGenerator:
@@ -102,7 +104,7 @@ class ClassicMaskGenerator:
         smooth = gaussian_filter(lab, sigma=(1, 1, 0))
         if self.merge_names:
             linear = linear_image(image)
-            namer = _LightnessNamer(self._palette, scene_reference(linear))
+            namer = _LightnessNamer(self._palette, scene_reference(linear), int(NAME_MIN_AREA * h * w))
             m = _merge(smooth, s, self.merge_m, linear, namer)
             l = _merge(smooth, _join_named(m, linear, namer), self.merge_l, linear, namer)
         else:
@@ -135,18 +137,26 @@ def _merge(
 
 
 class _LightnessNamer:
-    """Region mean colours -> the name id of black or white where the palette is sure of it (NAME_AGREE), else
-    -1 (any other name). Black and white are told from grey by lightness relative to the scene, which mean
-    colour distances, half-weighted on lightness, do not see."""
+    """Region mean colours and sizes -> the name id of black or white where the palette is sure of it
+    (NAME_AGREE), -1 for any other name, ANY_NAME for regions under `min_px` pixels. Black and white are told
+    from grey by lightness relative to the scene, which mean colour distances, half-weighted on lightness, do
+    not see; a small region (a dark spot of the floor, a highlight or a lighter stripe on a black object) is not
+    sure enough of its name to keep it apart."""
 
-    def __init__(self, palette: PaletteEncoder, reference: float) -> None:
-        self.palette, self.reference = palette, reference
+    def __init__(self, palette: PaletteEncoder, reference: float, min_px: int) -> None:
+        self.palette, self.reference, self.min_px = palette, reference, min_px
         self.neutral = np.array([palette.names.index("black"), palette.names.index("white")])
 
-    def __call__(self, mean_linear: np.ndarray) -> np.ndarray:  # [R, 3] -> [R] int
+    def __call__(self, mean_linear: np.ndarray, count: np.ndarray) -> np.ndarray:  # [R, 3], [R] -> [R] int
         p = self.palette.assign(mean_linear, self.reference)
         top = p.argmax(axis=1)
-        return np.where(np.isin(top, self.neutral) & (p.max(axis=1) >= NAME_AGREE), top, -1)
+        name = np.where(np.isin(top, self.neutral) & (p.max(axis=1) >= NAME_AGREE), top, -1)
+        return np.where(count >= self.min_px, name, ANY_NAME)
+
+    @staticmethod
+    def apart(a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | bool:
+        """Whether regions named a and b must not merge by mean colour."""
+        return (a != b) & (a != ANY_NAME) & (b != ANY_NAME)
 
     def names(self, mean_linear: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """[R, 3] -> the top name [R] and whether it is sure and chromatic or black or white [R] bool."""
@@ -214,16 +224,16 @@ def _rag(lab: np.ndarray, labels: np.ndarray, linear: np.ndarray | None = None, 
     named = namer is not None and linear is not None
     if named:
         total_linear = _region_means(linear, labels, n) * count[:, None]
-        name = namer(total_linear / count[:, None])
+        name = namer(total_linear / count[:, None], count)
     pairs = _adjacent_pairs(labels)
     rag = graph.RAG()
     for i in range(n):
-        extra = {"total linear": total_linear[i].copy(), "name": int(name[i])} if named else {"name": -1}
+        extra = {"total linear": total_linear[i].copy(), "name": int(name[i])} if named else {"name": ANY_NAME}
         rag.add_node(i, labels=[i], **{"pixel count": count[i], "total color": total[i].copy(), "mean color": total[i] / count[i]}, **extra)
     mean = total / count[:, None]
     weights = np.linalg.norm(mean[pairs[:, 0]] - mean[pairs[:, 1]], axis=1)
     if named:
-        weights = np.where(name[pairs[:, 0]] == name[pairs[:, 1]], weights, np.inf)
+        weights = np.where(namer.apart(name[pairs[:, 0]], name[pairs[:, 1]]), np.inf, weights)
     for (a, b), wgt in zip(pairs.tolist(), weights.tolist()):
         rag.add_edge(a, b, weight=wgt)
     return rag
@@ -231,7 +241,7 @@ def _rag(lab: np.ndarray, labels: np.ndarray, linear: np.ndarray | None = None, 
 
 def _weight_mean_color(rag: graph.RAG, src: int, dst: int, n: int) -> dict[str, float]:
     a, b = rag.nodes[dst], rag.nodes[n]
-    if a["name"] != b["name"]:
+    if _LightnessNamer.apart(a["name"], b["name"]):
         return {"weight": np.inf}
     return {"weight": float(np.linalg.norm(a["mean color"] - b["mean color"]))}
 
@@ -243,7 +253,7 @@ def _merge_mean_color(rag: graph.RAG, src: int, dst: int, namer: _LightnessNamer
     node["mean color"] = node["total color"] / node["pixel count"]
     if namer is not None:
         node["total linear"] += rag.nodes[src]["total linear"]
-        node["name"] = int(namer(node["total linear"][None] / node["pixel count"])[0])
+        node["name"] = int(namer(node["total linear"][None] / node["pixel count"], np.array([node["pixel count"]]))[0])
 
 
 def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
