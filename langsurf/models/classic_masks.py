@@ -253,7 +253,11 @@ def _merge_mean_color(rag: graph.RAG, src: int, dst: int, namer: _LightnessNamer
     node["mean color"] = node["total color"] / node["pixel count"]
     if namer is not None:
         node["total linear"] += rag.nodes[src]["total linear"]
-        node["name"] = int(namer(node["total linear"][None] / node["pixel count"], np.array([node["pixel count"]]))[0])
+        names = {node["name"], rag.nodes[src]["name"]} - {ANY_NAME}
+        if len(names) == 1 and ANY_NAME in (node["name"], rag.nodes[src]["name"]):
+            node["name"] = names.pop()  # a small region does not change the name of the one it joins
+        else:
+            node["name"] = int(namer(node["total linear"][None] / node["pixel count"], np.array([node["pixel count"]]))[0])
 
 
 def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
