@@ -45,6 +45,7 @@ class EvalSplit(str, Enum):
 
 class Level(str, Enum):
     auto = "auto"
+    max = "max"
     s = "s"
     m = "m"
     l = "l"  # noqa: E741

@@ -20,7 +20,7 @@ def query(
     heatmaps: Annotated[Path, typer.Option("--heatmaps", help="Folder for the heatmap, mask and overlay PNGs per view and query.csv / query.json.")] = Path("heatmaps"),
     out: Annotated[Optional[Path], typer.Option("--out", help="PLY point cloud of the 3D answer: needs `langsurf train --stage 2`, not in this version yet.")] = None,
     views: ViewsOpt = _D.views,
-    level: Annotated[Level, typer.Option("--level", help="Mask level: auto (per view, the one with the highest relevancy, as LangSplat's mIoU), s, m or l.")] = Level(_D.level),
+    level: Annotated[Level, typer.Option("--level", help="Mask level: auto (per view, the coarsest level whose relevancy is about the highest), max (the highest, LangSplat's rule, made for CLIP), s, m or l.")] = Level(_D.level),
     threshold: Annotated[float, typer.Option("--threshold", help="Mask threshold on the min-max normalised relevancy.")] = _D.threshold,
     scene: SceneOpt = None,
     hcam: Annotated[Optional[Path], typer.Option("--hcam", help=f"hcam.h5 with the segment features (default DATA/{scene_folder.HCAM}).")] = None,
