@@ -14,6 +14,7 @@ from langsurf.cli.main import main
 from langsurf.errors import LangsurfError
 from langsurf.synth import COLOURS, SynthConfig, generate, rle_decode
 from langsurf.synth.layout import ROOM_HALF
+from tests.ply_interop import check_header
 from langsurf.synth.texture import srgb_to_lab
 
 SMALL = SynthConfig(seed=3, views=6, width=160, height=120)
@@ -232,6 +233,7 @@ def _read_ply(path: Path) -> np.ndarray:
 def test_labelled_points(scene: Path) -> None:
     meta = _meta(scene)
     v = _read_ply(scene / "gt/points.ply")
+    check_header(scene / "gt/points.ply", len(v))
     xyz = np.stack([v["x"], v["y"], v["z"]], 1)
     normals = np.stack([v["nx"], v["ny"], v["nz"]], 1)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-4)

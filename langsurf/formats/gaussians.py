@@ -9,7 +9,10 @@ One `vertex` element, binary little-endian float32 properties, in this order:
     scale_0..2             log of the standard deviations
     rot_0..3               rotation quaternion w x y z (not necessarily normalised)
     lang_0..C-1, ins_0..C-1  optional langsurf features (stages 2 and 3), any width C, read from the header
-Header comments carry `langsurf_format_version N` and `langsurf_provenance {json}`.
+The header is graphdeco's (`ply`, `format`, `element vertex N`, the properties; see `formats/ply.py`) with one
+short comment after the properties: `langsurf_format_version N [provenance NAME.provenance.json sha256 HEX]`.
+The provenance (inputs' digests, options, the training result) is in that JSON sidecar beside the PLY, which
+the comment names with the sha256 of its bytes; a missing or different sidecar means "provenance unknown".
 
 The reader accepts any PLY with the graphdeco properties (binary either endianness or ascii, any scalar
 types, extra properties ignored) so a scene trained elsewhere can enter stages 2 and 3.
@@ -17,6 +20,7 @@ types, extra properties ignored) so a scene trained elsewhere can enter stages 2
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -26,15 +30,12 @@ from typing import Any
 import numpy as np
 
 from langsurf.errors import LangsurfError
+from langsurf.formats import ply
 from langsurf.formats.common import atomic_path
 
 FORMAT_VERSION = 1
 FEATURES = ("lang", "ins")
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
+PROVENANCE_SUFFIX = ".provenance.json"
 
 
 @dataclass
@@ -92,8 +93,18 @@ def _numbered(present: set[str], prefix: str) -> int:
     return count
 
 
+def provenance_path(path: str | os.PathLike) -> Path:
+    """The sidecar beside a Gaussian PLY that holds its provenance: stage1.ply -> stage1.provenance.json."""
+    path = Path(path)
+    return path.with_name(path.stem + PROVENANCE_SUFFIX)
+
+
 def write(path: str | os.PathLike, data: GaussianData) -> None:
-    """Validate `data` and write it atomically as a binary little-endian 3DGS PLY."""
+    """Validate `data` and write it atomically as a binary little-endian 3DGS PLY (+ its provenance sidecar).
+
+    The sidecar is written first and the PLY records its digest, so a crash between the two leaves a PLY whose
+    provenance reads as unknown ({}), never one that claims another file's provenance.
+    """
     data.validate(str(path))
     n, k_rest = len(data), data.sh_rest.shape[1]
     features = [f for f in FEATURES if f in data.features]
@@ -104,125 +115,71 @@ def write(path: str | os.PathLike, data: GaussianData) -> None:
     ] + [data.features[f] for f in features]
     table = np.concatenate([np.asarray(c, dtype=np.float32).reshape(n, -1) for c in columns], axis=1)
     names = _property_names(k_rest, {f: data.features[f].shape[1] for f in features})
-    header = ["ply", "format binary_little_endian 1.0", f"comment langsurf_format_version {FORMAT_VERSION}"]
-    header.append("comment langsurf_provenance " + json.dumps(data.provenance, sort_keys=True, default=str))
-    header.append(f"element vertex {n}")
-    header += [f"property float {name}" for name in names]
-    header.append("end_header")
-    if any("\n" in line for line in header):
-        raise ValueError("PLY header line contains a newline")
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii", errors="backslashreplace"))
-        f.write(np.ascontiguousarray(table, dtype="<f4").tobytes())
-
-
-@dataclass
-class _Header:
-    fmt: str
-    comments: list[str]
-    elements: list[tuple[str, int, list[tuple[str, str]]]]  # name, count, [(property, numpy type)]
-    data_offset: int
-
-
-def _read_header(path: Path) -> _Header:
-    if not path.is_file():
-        raise LangsurfError(f"{path}: file not found")
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise LangsurfError(f"{path}: not a PLY file")
-        fmt, comments, elements = "", [], []
-        while True:
-            raw = f.readline()
-            if not raw:
-                raise LangsurfError(f"{path}: PLY header has no end_header (truncated?)")
-            line = raw.decode("ascii", errors="replace").strip()
-            words = line.split()
-            if not words or words[0] == "obj_info":
-                continue
-            if words[0] == "end_header":
-                return _Header(fmt, comments, elements, f.tell())
-            if words[0] == "format" and len(words) >= 2:
-                fmt = words[1]
-            elif words[0] == "comment":
-                comments.append(line[len("comment "):])
-            elif words[0] == "element" and len(words) == 3:
-                elements.append((words[1], int(words[2]), []))
-            elif words[0] == "property" and elements and len(words) == 3 and words[1] in _PLY_TYPES:
-                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-            elif words[0] == "property" and elements and words[1] == "list":
-                if elements[-1][0] == "vertex" or not any(e[0] == "vertex" for e in elements):
-                    raise LangsurfError(f"{path}: list properties before or in the vertex element are not supported")
-            else:
-                raise LangsurfError(f"{path}: malformed PLY header line {line!r}")
-
-
-def _read_vertices(path: Path, header: _Header) -> np.ndarray:
-    """The vertex element as a structured array."""
-    endian = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "<"}.get(header.fmt)
-    if endian is None:
-        raise LangsurfError(f"{path}: unknown PLY format {header.fmt!r}")
-    offset = header.data_offset
-    for name, count, props in header.elements:
-        dtype = np.dtype([(p, endian + t) for p, t in props])
-        if name == "vertex":
-            if header.fmt == "ascii":
-                with open(path, "rb") as f:
-                    f.seek(offset)
-                    lines = [f.readline() for _ in range(count)]
-                try:
-                    values = np.loadtxt(lines, dtype=np.float64, ndmin=2)
-                except ValueError as e:
-                    raise LangsurfError(f"{path}: unreadable ASCII vertex data ({e})") from e
-                if values.shape != (count, len(props)):
-                    raise LangsurfError(f"{path}: PLY is truncated: expected {count} vertices of {len(props)} values")
-                out = np.empty(count, dtype=dtype)
-                for j, (p, _) in enumerate(props):
-                    out[p] = values[:, j]
-                return out
-            needed = dtype.itemsize * count
-            if path.stat().st_size - offset < needed:
-                raise LangsurfError(f"{path}: PLY is truncated: {count} vertices need {needed} bytes of data")
-            return np.fromfile(path, dtype=dtype, count=count, offset=offset)
-        if header.fmt == "ascii":
-            raise LangsurfError(f"{path}: ASCII PLY with elements before the vertex element is not supported")
-        offset += dtype.itemsize * count
-    raise LangsurfError(f"{path}: PLY has no vertex element")
+    vertices = np.ascontiguousarray(table, dtype="<f4").view([(name, "<f4") for name in names]).reshape(n)
+    comment = f"langsurf_format_version {FORMAT_VERSION}"
+    if data.provenance:
+        sidecar = provenance_path(path)
+        text = json.dumps({"ply": Path(path).name, "provenance": data.provenance}, sort_keys=True, indent=1, default=str) + "\n"
+        with atomic_path(sidecar) as tmp:
+            tmp.write_text(text)
+        comment += f" provenance {sidecar.name} sha256 {hashlib.sha256(text.encode()).hexdigest()}"
+    ply.write(path, vertices, comments=[comment])
 
 
 def read_provenance(path: str | os.PathLike) -> dict[str, Any]:
-    """The langsurf provenance of a Gaussian PLY from its header alone ({} if none)."""
-    for comment in _read_header(Path(path)).comments:
-        if comment.startswith("langsurf_provenance "):
+    """The langsurf provenance of a Gaussian PLY ({} if none, or if its sidecar is missing or not the one it names)."""
+    path = Path(path)
+    for comment in ply.read_header(path).comments:
+        words = comment.split()
+        if words[:1] == ["langsurf_provenance"]:  # written before the sidecar: the JSON in the header
             try:
                 return json.loads(comment[len("langsurf_provenance "):])
             except json.JSONDecodeError:
                 return {}
+        if words[:1] == ["langsurf_format_version"] and len(words) == 6 and words[2:5:2] == ["provenance", "sha256"]:
+            sidecar = path.with_name(words[3])
+            try:
+                raw = sidecar.read_bytes()
+                if hashlib.sha256(raw).hexdigest() == words[5]:
+                    return json.loads(raw)["provenance"]
+            except (OSError, ValueError, KeyError, TypeError):
+                pass
+            return {}
     return {}
+
+
+def sh_degree_of(header: ply.Header) -> int | None:
+    """SH degree of a 3DGS PLY from its header's f_rest properties; None if they do not form one."""
+    vertex = header.element("vertex")
+    k_rest3 = _numbered({p for p, _ in vertex.properties} if vertex else set(), "f_rest")
+    k = k_rest3 // 3 + 1
+    degree = int(round(np.sqrt(k))) - 1
+    return degree if k_rest3 % 3 == 0 and (degree + 1) ** 2 == k else None
 
 
 def read(path: str | os.PathLike) -> GaussianData:
     """Read a 3DGS PLY (graphdeco layout); missing properties are a LangsurfError that names them."""
     path = Path(path)
-    header = _read_header(path)
+    header = ply.read_header(path)
     for comment in header.comments:
         if comment.startswith("langsurf_format_version "):
             version = int(comment.split()[1])
             if version > FORMAT_VERSION:
                 raise LangsurfError(f"{path}: Gaussian PLY format version {version} is newer than this langsurf supports ({FORMAT_VERSION})")
-    vertex_props = next((props for name, _, props in header.elements if name == "vertex"), None)
-    if vertex_props is None:
+    vertex = header.element("vertex")
+    if vertex is None:
         raise LangsurfError(f"{path}: PLY has no vertex element")
-    present = {p for p, _ in vertex_props}
-    k_rest3 = _numbered(present, "f_rest")
-    required = _property_names(0, {})
-    required.remove("nx"), required.remove("ny"), required.remove("nz")
+    present = {p for p, _ in vertex.properties}
+    required = [p for p in _property_names(0, {}) if p not in ("nx", "ny", "nz")]
     missing = [p for p in required if p not in present]
     if missing:
         raise LangsurfError(f"{path}: not a 3DGS Gaussian PLY: missing properties {', '.join(missing)}")
-    k_rest = k_rest3 // 3
-    if 3 * k_rest != k_rest3 or int(round(np.sqrt(k_rest + 1))) ** 2 != k_rest + 1:
+    degree = sh_degree_of(header)
+    if degree is None:
+        k_rest3 = sum(1 for p in present if p.startswith("f_rest_"))
         raise LangsurfError(f"{path}: {k_rest3} f_rest properties do not form a spherical-harmonic degree")
-    v = _read_vertices(path, header)
+    k_rest = (degree + 1) ** 2 - 1
+    v = ply.read_vertices(path, header)
     n = len(v)
 
     def cols(*names: str) -> np.ndarray:
@@ -232,7 +189,7 @@ def read(path: str | os.PathLike) -> GaussianData:
     for feat in FEATURES:
         if width := _numbered(present, feat):
             features[feat] = cols(*[f"{feat}_{i}" for i in range(width)])
-    rest = cols(*[f"f_rest_{i}" for i in range(k_rest3)]) if k_rest3 else np.zeros((n, 0), np.float32)
+    rest = cols(*[f"f_rest_{i}" for i in range(3 * k_rest)]) if k_rest else np.zeros((n, 0), np.float32)
     data = GaussianData(
         means=cols("x", "y", "z"),
         sh_dc=cols("f_dc_0", "f_dc_1", "f_dc_2"),

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from langsurf.formats import ply
 from langsurf.formats.common import staged_folder
 from langsurf.progress import Progress, no_progress
 from langsurf.synth.labels import view_labels
@@ -25,7 +26,6 @@ FORMAT_VERSION = 1
 SPARSE_POINTS_PER_VIEW = 150
 OBJECT_POINT_DENSITY = 6000.0  # labelled surface points per square metre on objects
 ROOM_POINT_DENSITY = 150.0  # ... on the floor and walls
-_PLY_TYPES = {"<f4": "float", "|u1": "uchar", "<i4": "int"}
 
 
 @dataclass
@@ -176,14 +176,7 @@ def _write_labelled_points(path: Path, layout: Layout, renderer: Renderer, rng: 
     for k, channel in enumerate(("red", "green", "blue")):
         vertex[channel] = rgb[:, k]
     vertex["label"], vertex["instance"] = category, instance
-    header = ["ply", "format binary_little_endian 1.0",
-              "comment label: index into gt/scene.json categories, -1 for the room; instance: index into instances, -1 for the room",
-              f"element vertex {len(points)}"]
-    header += [f"property {_PLY_TYPES[vertex.dtype[n].str]} {n}" for n in vertex.dtype.names]
-    header.append("end_header")
-    with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(vertex.tobytes())
+    ply.write(path, vertex, comments=["label: index into gt/scene.json categories, -1 for the room; instance: index into instances, -1 for the room"])
     return len(points)
 
 
