@@ -4,6 +4,8 @@ A `torch.save` dict (written atomically) with
     format="langsurf.checkpoint", format_version, stage, iteration (iterations done),
     params {name: tensor}, sh_degree, optimizer (state_dict), densify (strategy state),
     rng {torch, numpy, python}, config (the run's options, a dict), key (digest of inputs + options).
+It is loaded with `torch.load(weights_only=True)` and only the numpy types of the RNG state allowed, so
+loading a checkpoint (also by `langsurf info`) cannot run code.
 """
 
 from __future__ import annotations
@@ -58,13 +60,7 @@ def read(path: str | os.PathLike) -> Checkpoint:
     path = Path(path)
     if not path.is_file():
         raise LangsurfError(f"{path}: checkpoint not found; train without --resume to start afresh")
-    try:
-        # Our own file with numpy/python RNG states inside, hence weights_only=False.
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, OSError) as e:
-        raise LangsurfError(f"{path}: unreadable checkpoint ({e.__class__.__name__}); delete it and train without --resume") from e
-    if not isinstance(payload, dict) or payload.get("format") != KIND:
-        raise LangsurfError(f"{path}: not a langsurf training checkpoint")
+    payload = _load(path)
     if payload.get("format_version") != FORMAT_VERSION:
         raise LangsurfError(f"{path}: checkpoint version {payload.get('format_version')} is not supported; train without --resume")
     fields = {k: payload[k] for k in Checkpoint.__dataclass_fields__ if k in payload}
@@ -72,3 +68,32 @@ def read(path: str | os.PathLike) -> Checkpoint:
     if missing:
         raise LangsurfError(f"{path}: corrupt checkpoint (no {', '.join(sorted(missing))}); train without --resume")
     return Checkpoint(**fields)
+
+
+def _load(path: Path) -> dict[str, Any]:
+    """The checkpoint's dict, unpickled with only tensors, plain types and numpy's RNG-state types allowed."""
+    allowed = [np._core.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32)), type(np.dtype(np.float64))]
+    try:
+        with torch.serialization.safe_globals(allowed):
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, OSError) as e:
+        raise LangsurfError(f"{path}: unreadable checkpoint ({e.__class__.__name__}); delete it and train without --resume") from e
+    if not isinstance(payload, dict) or payload.get("format") != KIND:
+        raise LangsurfError(f"{path}: not a langsurf training checkpoint")
+    return payload
+
+
+def summary(path: str | os.PathLike) -> dict[str, Any]:
+    """What `langsurf info` shows of a checkpoint: format, stage, iterations done, SH degree, parameter shapes, key."""
+    path = Path(path)
+    if not path.is_file():
+        raise LangsurfError(f"{path}: file not found")
+    payload = _load(path)
+    params = payload.get("params", {})
+    return {
+        "format": KIND, "format_version": payload.get("format_version"), "stage": payload.get("stage"),
+        "iteration": payload.get("iteration"), "sh_degree": payload.get("sh_degree"), "key": payload.get("key"),
+        "gaussians": len(next(iter(params.values()))) if params else 0,
+        "arrays": {f"params/{k}": f"{str(v.dtype).removeprefix('torch.')} {list(v.shape)}" for k, v in params.items()},
+        "options": payload.get("config", {}),
+    }

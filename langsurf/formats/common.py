@@ -138,3 +138,11 @@ def open_h5(path: str | os.PathLike, kind: str, supported_versions: tuple[int, .
 def read_json_attr(obj: h5py.Group | h5py.File, key: str) -> dict[str, Any]:
     raw = obj.attrs.get(key, "{}")
     return json.loads(raw)
+
+
+def describe(group: h5py.Group, descriptions: Mapping[str, Mapping[str, str]]) -> None:
+    """Put `descriptions` ({dataset path: {"convention": ..., "units": ...}}) on the datasets of `group` that exist,
+    so that h5dump, h5py and `langsurf info` show what the numbers mean without the docs."""
+    for name, attrs in descriptions.items():
+        if name in group:
+            write_attrs(group[name], attrs)

@@ -17,6 +17,7 @@ HDF5 layout (FORMAT_VERSION 1)
         seg_s, seg_m, seg_l        [H, W] int32, -1 = no segment
         feat_s, feat_m, feat_l     [M_level, D] float16, L2-normalised
         latent_s, latent_m, latent_l  [M_level, 3] float32 (only after fit-autoencoder)
+Every dataset carries a `convention` attribute saying the above (DESCRIPTIONS).
 """
 
 from __future__ import annotations
@@ -30,13 +31,19 @@ import h5py
 import numpy as np
 
 from langsurf.errors import LangsurfError
-from langsurf.formats.common import atomic_path, open_h5, provenance, read_json_attr, write_attrs
+from langsurf.formats.common import atomic_path, describe, open_h5, provenance, read_json_attr, write_attrs
 from langsurf.models.base import LEVELS
 
 KIND = "langsurf.hcam"
 FORMAT_VERSION = 1
 FILENAME = "hcam.h5"  # its default name in a scene folder
 LATENT_DIM = 3
+DESCRIPTIONS = {
+    **{f"seg_{lv}": {"convention": f"level {lv} segment index per pixel: segment j is seg == j (row j of feat_{lv}); -1 = no segment",
+                     "units": "index"} for lv in LEVELS},
+    **{f"feat_{lv}": {"convention": f"one L2-normalised feature per level {lv} segment, pooled over its mask (paper eq. 3)"} for lv in LEVELS},
+    **{f"latent_{lv}": {"convention": f"autoencoder latent of each row of feat_{lv}"} for lv in LEVELS},
+}
 
 
 @dataclass
@@ -117,6 +124,7 @@ def write(path: str | os.PathLike, hcam: Hcam) -> None:
                 g[f"feat_{level}"] = img.features[level].astype(np.float16)
                 if img.latents is not None:
                     g[f"latent_{level}"] = img.latents[level].astype(np.float32)
+            describe(g, DESCRIPTIONS)
 
 
 def read(path: str | os.PathLike, maps: bool | Collection[str] = True) -> Hcam:

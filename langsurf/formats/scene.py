@@ -19,6 +19,8 @@ HDF5 layout (FORMAT_VERSION 1)
               sha256 [N] str (optional: hex sha256 of each image file, "" where unknown)
     points/   xyz [P, 3] f64, rgb [P, 3] uint8, error [P] f32 (reprojection error in px, NaN if unknown)
     normalization/  attrs center [3] f64, scale f64
+Every dataset (and the normalisation group) carries `convention` (and `units` where it has any) attributes
+saying the above (DESCRIPTIONS), so the file explains itself in h5dump, h5py and `langsurf info`.
 """
 
 from __future__ import annotations
@@ -34,11 +36,27 @@ import h5py
 import numpy as np
 
 from langsurf.errors import LangsurfError, listing
-from langsurf.formats.common import atomic_path, file_digest, open_h5, provenance, read_json_attr, write_attrs
+from langsurf.formats.common import atomic_path, describe, file_digest, open_h5, provenance, read_json_attr, write_attrs
 
 KIND = "langsurf.scene"
 FORMAT_VERSION = 1
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+_AXES = "OpenCV/COLMAP camera axes: x right, y down, z forward"
+DESCRIPTIONS = {
+    "cameras/model": {"convention": "COLMAP camera model name; PINHOLE after langsurf colmap undistorted the images"},
+    "cameras/size": {"convention": "width, height", "units": "px"},
+    "cameras/intrinsics": {"convention": "fx, fy, cx, cy (COLMAP: the top-left pixel's centre is at 0.5, 0.5)", "units": "px"},
+    "cameras/distortion": {"convention": "OpenCV order k1, k2, p1, p2, k3; zeros for PINHOLE"},
+    "images/name": {"convention": "image path relative to the file attribute image_dir"},
+    "images/camera": {"convention": "0-based index into the rows of cameras/*"},
+    "images/R": {"convention": f"world-to-camera rotation, {_AXES}: x_cam = R @ x_world + t"},
+    "images/t": {"convention": f"world-to-camera translation, {_AXES}: x_cam = R @ x_world + t", "units": "world units of the input poses"},
+    "images/sha256": {"convention": "hex sha256 of the image file image_dir/name; empty where unknown"},
+    "points/xyz": {"convention": "sparse points in the world frame of the input poses", "units": "world units of the input poses"},
+    "points/rgb": {"convention": "sRGB colour, 0-255"},
+    "points/error": {"convention": "reprojection error; NaN where unknown", "units": "px"},
+    "normalization": {"convention": "x_normalised = (x_world - center) * scale, about the unit sphere; internal thresholds only"},
+}
 
 
 @dataclass
@@ -164,6 +182,7 @@ def write(path: str | os.PathLike, scene: Scene, inputs: dict[str, str] | None =
         g["error"] = np.asarray(scene.points_error, dtype=np.float32).reshape(-1)
         g = f.create_group("normalization")
         write_attrs(g, {"center": np.asarray(scene.center, dtype=np.float64), "scale": float(scene.scale)})
+        describe(f, DESCRIPTIONS)
 
 
 def read(path: str | os.PathLike) -> Scene:
