@@ -9,6 +9,7 @@ import pytest
 from langsurf.formats import scene as scene_format
 from langsurf.stages.colmap import ColmapConfig, run_colmap
 from langsurf.synth import SynthConfig, generate
+from tests.graphdeco_reader import assert_matches_scene
 
 VIEWS = 12
 
@@ -57,6 +58,7 @@ def test_sfm_registers_every_synthetic_view(synthetic: Path, tmp_path: Path) -> 
     scene = scene_format.read(data / "scene.h5")
     assert scene.image_dir == "undistorted/images"
     assert all(c.model == "PINHOLE" for c in scene.cameras)
+    assert_matches_scene(data / "undistorted", scene)  # graphdeco's `train.py -s DATA/undistorted` reads it
     assert all(scene.image_path(data, i).is_file() for i in range(len(scene.images)))
     true_centres = {im.name: im.center for im in true_scene.images}
     est = np.array([im.center for im in scene.images])

@@ -9,7 +9,10 @@ Sources (chosen by `ColmapConfig.source`, or detected in this order):
   incremental (or global) mapping, the largest model kept, written as COLMAP binary to DATA/sparse/0.
 
 Every result is undistorted to pinhole cameras: the images then live in DATA/undistorted/images (scene.h5's
-image_dir points there) unless the source is pinhole already; scene.h5 records the digest of each image it
+image_dir points there) unless the source is pinhole already. DATA/undistorted/{images,sparse/0} is then a
+pinhole COLMAP model beside its images, as graphdeco's convert.py leaves a folder, for every source but a
+pinhole COLMAP model (whose DATA already is one): images already pinhole are hard-linked into it. It is what
+graphdeco's `train.py -s`, gsplat's and nerfstudio's COLMAP parsers read; scene.h5 records the digest of each image it
 points to, so later stages notice a photo replaced since. Imported scenes without sparse points get them
 by triangulating SIFT matches with the known poses. The work happens in a temporary folder inside DATA whose
 results are moved in at the end, so a failure leaves DATA as it was. An existing DATA/scene.h5 that is not a
@@ -52,6 +55,7 @@ EXHAUSTIVE_MAX_IMAGES = 150  # "auto" matching: all pairs up to this many images
 FOCAL_RATIO_RANGE = (0.1, 10.0)  # plausible focal length / max(width, height); outside it the model is rejected
 SPARSE_DIR = "sparse/0"
 UNDISTORTED_DIR = "undistorted"
+EXPORTED_SOURCES = ("transforms", "strecha")  # imports that get undistorted/{images,sparse/0} written for other tools
 
 
 @dataclass
@@ -130,6 +134,8 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
             _check_imported(imported, sizes)
             if len(imported.points_xyz) == 0:
                 imported = _triangulate(imported, config, work, progress)
+            if source in EXPORTED_SOURCES:
+                colmap_model.export(imported, work / UNDISTORTED_DIR)
         progress("write scene", 0, 1)
         scene = _scene(imported, data_dir, work, digest)
         scene.validate(str(scene_path))
@@ -211,6 +217,10 @@ def _up_to_date(
     same = scene.provenance["inputs"] == inputs and scene.provenance["options"] == options
     if not same or not (scene_path.parent / scene.image_dir).is_dir():
         return None
+    undistorted = scene_path.parent / UNDISTORTED_DIR
+    if options["source"] in EXPORTED_SOURCES or scene.image_dir == f"{UNDISTORTED_DIR}/images":
+        if colmap_model.find_model(undistorted) != undistorted / colmap_model.EXPORT_MODEL_DIR:
+            return None  # undistorted/sparse/0 removed, or the scene predates it
     for i, im in enumerate(scene.images):
         path = scene.image_path(scene_path.parent, i)
         if not (im.sha256 and path.is_file() and digest(path) == im.sha256):
@@ -379,25 +389,20 @@ def _triangulate(imported: ImportedScene, config: ColmapConfig, work: Path, prog
     # The model must use the database's image and camera ids; each image keeps its own database camera.
     by_name = {im.name: im for im in imported.images}
     posed = work / "posed"
-    posed.mkdir()
     db = pycolmap.Database.open(database)
     try:
-        rows = db.read_all_images()
-        cam_lines, image_lines = [], []
-        for row in rows:
+        cameras, images = {}, []
+        for row in db.read_all_images():
             im = by_name[row.name]
             cam = imported.cameras[im.camera]
             db_cam = db.read_camera(row.camera_id)
             db_cam.params = [cam.fx, cam.fy, cam.cx, cam.cy]
             db.update_camera(db_cam)
-            cam_lines.append(f"{row.camera_id} PINHOLE {cam.width} {cam.height} {_num(cam.fx, cam.fy, cam.cx, cam.cy)}")
-            qx, qy, qz, qw = pycolmap.Rotation3d(im.R).quat
-            image_lines.append(f"{row.image_id} {_num(qw, qx, qy, qz, *im.t)} {row.camera_id} {row.name}\n")
+            cameras[row.camera_id] = cam
+            images.append((row.image_id, dataclasses.replace(im, camera=row.camera_id)))
     finally:
         db.close()
-    (posed / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
-    (posed / "images.txt").write_text("\n".join(image_lines) + "\n")
-    (posed / "points3D.txt").write_text("")
+    colmap_model.write_model(posed, cameras, images, binary=False)
     out = work / "triangulated"
     out.mkdir()
     rec = pycolmap.triangulate_points(
@@ -425,10 +430,6 @@ def _scene(imported: ImportedScene, data_dir: Path, work: Path, digest: Callable
         imported.cameras, images, imported.points_xyz, imported.points_rgb, imported.points_error,
         image_dir=rel.as_posix(), center=center, scale=scale,
     )
-
-
-def _num(*values: float) -> str:
-    return " ".join(f"{float(v):.17g}" for v in values)
 
 
 def _nanmean(values: np.ndarray) -> float:
