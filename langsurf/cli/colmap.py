@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -69,6 +70,8 @@ def colmap(
     )
     with progress_display(quiet) as progress:
         result = run_colmap(data, config, progress)
+    for note in result.notes:
+        print(f"note: {note}", file=sys.stderr)
     summary = {
         "scene": result.scene_path,
         "source": result.source,

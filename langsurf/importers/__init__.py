@@ -1,7 +1,8 @@
 """Importers of existing camera poses: one module per input format, each returning an `ImportedScene`.
 
 - `colmap_model`: a COLMAP model (binary or text) in `DATA/sparse/0` or `DATA/sparse`.
-- `transforms_json`: nerfstudio / instant-ngp `DATA/transforms.json` (camera-to-world, OpenGL axes).
+- `transforms_json`: nerfstudio / instant-ngp `DATA/transforms.json` (camera-to-world, OpenGL axes), or a
+  Blender scene's `DATA/transforms_train.json`.
 - `strecha`: Strecha `.camera` files (camera-to-world rotation, centre, K), as in the EPFL multi-view benchmark.
 
 Every importer returns world-to-camera poses in the OpenCV/COLMAP convention and undistorted (pinhole)
@@ -41,6 +42,7 @@ class ImportedScene:
     skipped: int = 0  # posed frames whose image file is missing
     found: int = 0  # posed frames in the source, skipped ones included
     mean_reprojection_error: float = float("nan")  # px, over all observations of the points
+    notes: list[str] = field(default_factory=list)  # what the import did not use or changed, one sentence each
 
 
 def is_image(path: Path) -> bool:

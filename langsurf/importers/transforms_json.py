@@ -1,11 +1,23 @@
-"""nerfstudio / instant-ngp `transforms.json`.
+"""nerfstudio / instant-ngp `transforms.json`, and Blender / NeRF-synthetic `transforms_train.json`.
 
 Expected layout::
 
     DATA/
       transforms.json    fl_x (or camera_angle_x), [fl_y, cx, cy, w, h, k1, k2, k3, p1, p2, camera_model],
-                         frames: [{file_path, transform_matrix, [per-frame intrinsics]}]
+                         [applied_transform, ply_file_path],
+                         frames: [{file_path, transform_matrix, [per-frame intrinsics], [mask_path]}]
       images/            the frames' files (file_path is relative to transforms.json)
+      sparse_pc.ply      [ply_file_path: the sparse points, x y z red green blue, in the file's world frame]
+
+or, for a Blender scene (NeRF-synthetic), no transforms.json but transforms_train.json (camera_angle_x,
+frames with file_path "./train/r_0" without extension) beside train/. Its transforms_test.json and
+transforms_val.json are not imported: langsurf holds views out with `train --eval-split`.
+
+World frame: nerfstudio's `ns-process-data` rotates (and may move) the COLMAP world it came from and records
+that as `applied_transform` (3x4, x_file = A @ x_colmap); the importer undoes it, for the poses and the
+`ply_file_path` points, so the scene is in the COLMAP frame again. Only a rigid transform can be undone.
+Alpha: frames with an alpha channel (RGBA PNGs, as in Blender scenes) are composited onto black, train's
+default `--background`, into `work_dir/undistorted/images`. `mask_path` masks are not used (the note says so).
 
 Poses: `transform_matrix` is camera-to-world with OpenGL camera axes (x right, y up, z backward). The scene
 stores world-to-camera with OpenCV axes in the same world frame:
@@ -27,10 +39,12 @@ import cv2
 import numpy as np
 
 from langsurf.errors import LangsurfError
+from langsurf.formats import ply
 from langsurf.formats.scene import Camera, PosedImage
 from langsurf.importers import ImportedScene, camera_index, is_near_rotation, nearest_rotation
 
 FILENAME = "transforms.json"
+BLENDER_FILENAME = "transforms_train.json"  # read when there is no transforms.json
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 INTRINSIC_KEYS = ("fl_x", "fl_y", "camera_angle_x", "camera_angle_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "p1", "p2", "camera_model")
 SUPPORTED_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
@@ -45,8 +59,13 @@ def c2w_opengl_to_w2c_opencv(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, -R @ c2w_cv[:3, 3]
 
 
+def json_path(data_dir: Path) -> Path | None:
+    """DATA/transforms.json, else DATA/transforms_train.json, else None."""
+    return next((p for p in (data_dir / FILENAME, data_dir / BLENDER_FILENAME) if p.is_file()), None)
+
+
 def read_json(data_dir: Path) -> dict[str, Any]:
-    path = data_dir / FILENAME
+    path = json_path(data_dir) or data_dir / FILENAME
     try:
         meta = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -72,9 +91,47 @@ def frame_path(data_dir: Path, file_path: str) -> Path | None:
 
 
 def input_files(data_dir: Path) -> list[Path]:
-    """transforms.json and the frames' image files that exist."""
+    """transforms.json, its points' PLY and the frames' image files that exist."""
+    path = json_path(data_dir)
+    if path is None:
+        return []
     meta = read_json(data_dir)
-    return [data_dir / FILENAME] + [p for f in meta["frames"] if (p := frame_path(data_dir, f["file_path"])) is not None]
+    points = [data_dir / meta["ply_file_path"]] if isinstance(meta.get("ply_file_path"), str) else []
+    return [path, *points] + [p for f in meta["frames"] if (p := frame_path(data_dir, f["file_path"])) is not None]
+
+
+def world_from_file(path: Path, meta: dict[str, Any]) -> np.ndarray:
+    """[4, 4] rigid transform that undoes `applied_transform` (identity without one): x_colmap = M @ x_file."""
+    if "applied_transform" not in meta:
+        return np.eye(4)
+    try:
+        a = np.asarray(meta["applied_transform"], dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise LangsurfError(f"{path}: applied_transform is not a matrix of numbers ({e})") from e
+    if a.shape not in ((3, 4), (4, 4)) or not np.all(np.isfinite(a)):
+        raise LangsurfError(f"{path}: applied_transform must be a finite 3x4 or 4x4 matrix, got shape {a.shape}")
+    if not is_near_rotation(a[:3, :3]) or (a.shape == (4, 4) and not np.allclose(a[3], [0, 0, 0, 1])):
+        raise LangsurfError(f"{path}: applied_transform is not a rotation and translation (scaled or sheared), which cannot be undone")
+    R = nearest_rotation(a[:3, :3])
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = R.T, -R.T @ a[:3, 3]
+    return m
+
+
+def _points(data_dir: Path, path: Path, meta: dict[str, Any], world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The `ply_file_path` points (xyz [P, 3] in the COLMAP frame, rgb [P, 3] uint8, error [P] NaN); none without one."""
+    if not isinstance(meta.get("ply_file_path"), str):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32)
+    ply_path = data_dir / meta["ply_file_path"]
+    header = ply.read_header(ply_path)
+    names = {p for p, _ in header.element("vertex").properties} if header.element("vertex") else set()
+    if not {"x", "y", "z"} <= names:
+        raise LangsurfError(f"{ply_path}: ply_file_path of {path.name} has no x, y, z vertex properties")
+    v = ply.read_vertices(ply_path, header)
+    xyz = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64) @ world[:3, :3].T + world[:3, 3]
+    colours = ("red", "green", "blue")
+    rgb = np.stack([v[c] for c in colours], axis=1).astype(np.uint8) if set(colours) <= names else np.full((len(v), 3), 128, np.uint8)
+    return xyz, rgb, np.full(len(v), np.nan, np.float32)
 
 
 def _intrinsics(path: Path, meta: dict[str, Any], frame: dict[str, Any], index: int, image: Path) -> Camera:
@@ -106,8 +163,9 @@ def _intrinsics(path: Path, meta: dict[str, Any], frame: dict[str, Any], index: 
 
 def load(data_dir: Path, work_dir: Path) -> ImportedScene:
     """Import `data_dir/transforms.json` (see the module docstring for the layout and the axis conversion)."""
-    path = data_dir / FILENAME
+    path = json_path(data_dir) or data_dir / FILENAME
     meta = read_json(data_dir)
+    world = world_from_file(path, meta)
     frames = []  # (image path, Camera, R, t)
     skipped = 0
     for i, frame in enumerate(meta["frames"]):
@@ -124,7 +182,9 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
             raise LangsurfError(f"{path}: frame {i} transform_matrix must be a finite 4x4 or 3x4 matrix")
         if not is_near_rotation(c2w[:3, :3]):
             raise LangsurfError(f"{path}: frame {i} transform_matrix has no rotation part (it is scaled, sheared or mirrored)")
-        frames.append((image, camera, *c2w_opengl_to_w2c_opencv(c2w)))
+        m = np.eye(4)
+        m[:3, :4] = c2w[:3, :4]
+        frames.append((image, camera, *c2w_opengl_to_w2c_opencv(world @ m)))
     if not frames:
         raise LangsurfError(f"{path}: none of the {len(meta['frames'])} frames' image files exist")
     source_dir = Path(os.path.commonpath([str(f[0].parent) for f in frames]))
@@ -133,15 +193,38 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
     for image, camera, R, t in frames:
         images.append(PosedImage(image.relative_to(source_dir).as_posix(), camera_index(cameras, camera), R, t))
     image_dir = source_dir
-    if any(c.model == "OPENCV" for c in cameras):
+    notes = []
+    with_alpha = sum(_has_alpha(source_dir / im.name) for im in images)
+    if with_alpha:
+        notes.append(f"{path.name}: the alpha of {with_alpha} images is composited onto black (train with --background black)")
+    masked = sum("mask_path" in f for f in meta["frames"])
+    if masked:
+        notes.append(f"{path.name}: mask_path of {masked} frames is not used: every pixel is trained on")
+    if any(c.model == "OPENCV" for c in cameras) or with_alpha:
         image_dir = work_dir / "undistorted" / "images"
         cameras = _undistort(source_dir, image_dir, cameras, images)
     images.sort(key=lambda i: i.name)
-    return ImportedScene("transforms", cameras, images, image_dir, skipped=skipped, found=len(meta["frames"]))
+    xyz, rgb, err = _points(data_dir, path, meta, world)
+    return ImportedScene("transforms", cameras, images, image_dir, xyz, rgb, err, skipped=skipped, found=len(meta["frames"]), notes=notes)
+
+
+def _has_alpha(path: Path) -> bool:
+    if path.suffix.lower() not in (".png", ".tif", ".tiff"):
+        return False
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    return img is not None and img.ndim == 3 and img.shape[2] == 4
+
+
+def _composite(img: np.ndarray) -> np.ndarray:
+    """[H, W, 4] BGRA -> [H, W, 3] BGR over black; other images as they are."""
+    if img.ndim != 3 or img.shape[2] != 4:
+        return img
+    alpha = img[..., 3:].astype(np.float32) / np.iinfo(img.dtype).max
+    return np.round(img[..., :3] * alpha).astype(img.dtype)
 
 
 def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: list[PosedImage]) -> list[Camera]:
-    """Write undistorted copies of the images; return the pinhole cameras they now have."""
+    """Write undistorted copies of the images, alpha composited onto black; return the pinhole cameras they now have."""
     pinhole = []
     maps = []
     for c in cameras:
@@ -157,7 +240,7 @@ def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: l
         src, dst = source_dir / im.name, out_dir / im.name
         dst.parent.mkdir(parents=True, exist_ok=True)
         c = cameras[im.camera]
-        if maps[im.camera] is None:
+        if maps[im.camera] is None and not _has_alpha(src):
             dst.write_bytes(src.read_bytes())
             continue
         img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -165,7 +248,8 @@ def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: l
             raise LangsurfError(f"{src}: unreadable image")
         if img.shape[:2] != (c.height, c.width):
             raise LangsurfError(f"{src}: image is {img.shape[1]}x{img.shape[0]} but transforms.json says {c.width}x{c.height}")
-        out = cv2.remap(img, *maps[im.camera], interpolation=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        if not cv2.imwrite(str(dst), out, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        img = _composite(img)
+        out = img if maps[im.camera] is None else cv2.remap(img, *maps[im.camera], interpolation=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        if not cv2.imwrite(str(dst), out, [cv2.IMWRITE_JPEG_QUALITY, 95] if dst.suffix.lower() in (".jpg", ".jpeg") else []):
             raise LangsurfError(f"{dst}: could not write the undistorted image")
     return pinhole

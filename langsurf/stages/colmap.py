@@ -3,7 +3,7 @@
 Sources (chosen by `ColmapConfig.source`, or detected in this order):
 - the previous run's source when DATA/scene.h5 came from SfM (so a rerun does not re-import its own model),
 - "colmap": a COLMAP model in DATA/sparse/0 (or DATA/sparse),
-- "transforms": DATA/transforms.json (nerfstudio / instant-ngp),
+- "transforms": DATA/transforms.json (nerfstudio / instant-ngp) or DATA/transforms_train.json (Blender),
 - "strecha": Strecha .camera files (DATA/gt_dense_cameras, DATA/cameras, DATA/images or DATA),
 - "photos": structure from motion with pycolmap on the CPU from DATA/images: SIFT features, matching,
   incremental (or global) mapping, the largest model kept, written as COLMAP binary to DATA/sparse/0.
@@ -87,6 +87,7 @@ class ColmapResult:
     seconds: float
     skipped: int = 0  # posed frames whose image is missing
     up_to_date: bool = False  # nothing was redone
+    notes: list[str] = dataclasses.field(default_factory=list)  # what the import did not use or changed
 
 
 def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_progress) -> ColmapResult:
@@ -146,7 +147,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
         progress("write scene", 1, 1)
     return ColmapResult(
         scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), imported.mean_reprojection_error,
-        time.perf_counter() - start, skipped=imported.skipped,
+        time.perf_counter() - start, skipped=imported.skipped, notes=imported.notes,
     )
 
 
@@ -188,7 +189,7 @@ def _detect(data_dir: Path, previous: str | None) -> str:
         return "photos"
     if colmap_model.find_model(data_dir) is not None:
         return "colmap"
-    if (data_dir / transforms_json.FILENAME).is_file():
+    if transforms_json.json_path(data_dir) is not None:
         return "transforms"
     if strecha.camera_files(data_dir):
         return "strecha"
