@@ -119,7 +119,8 @@ def test_blender_scene_imports_with_alpha_composited(blender: tuple[Path, np.nda
     root, centres = blender
     result = run_colmap(root, ColmapConfig())
     assert (result.source, result.registered) == ("transforms", 8) and result.points > 0  # triangulated: few at this size
-    assert any("alpha of 8 images is composited onto black" in n for n in result.notes)
+    assert result.notes == ["transforms_train.json: the alpha of 8 images is composited onto black (train with --background black)",
+                            "transforms_test.json not imported: the scene is transforms_train.json's frames (hold views out with train --eval-split)"]
     scene = scene_format.read(root / "scene.h5")
     np.testing.assert_allclose(np.array([im.center for im in scene.images]), centres[np.argsort([f"r_{i}" for i in range(8)])], atol=1e-6)
     assert scene.image_dir == "undistorted/images"

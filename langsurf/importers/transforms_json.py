@@ -197,6 +197,10 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
     with_alpha = sum(_has_alpha(source_dir / im.name) for im in images)
     if with_alpha:
         notes.append(f"{path.name}: the alpha of {with_alpha} images is composited onto black (train with --background black)")
+    if path.name == BLENDER_FILENAME:
+        held_out = [p.name for p in (data_dir / "transforms_val.json", data_dir / "transforms_test.json") if p.is_file()]
+        if held_out:
+            notes.append(f"{' and '.join(held_out)} not imported: the scene is {path.name}'s frames (hold views out with train --eval-split)")
     masked = sum("mask_path" in f for f in meta["frames"])
     if masked:
         notes.append(f"{path.name}: mask_path of {masked} frames is not used: every pixel is trained on")
