@@ -39,8 +39,8 @@ FORMAT_VERSION = 1
 FILENAME = "hcam.h5"  # its default name in a scene folder
 LATENT_DIM = 3
 DESCRIPTIONS = {
-    **{f"seg_{lv}": {"convention": f"level {lv} segment index per pixel: segment j is seg == j (row j of feat_{lv}); -1 = no segment",
-                     "units": "index"} for lv in LEVELS},
+    **{f"seg_{lv}": {"convention": f"level {lv} segment index per pixel: segment j is seg == j (row j of feat_{lv}); -1 = no segment"}
+       for lv in LEVELS},
     **{f"feat_{lv}": {"convention": f"one L2-normalised feature per level {lv} segment, pooled over its mask (paper eq. 3)"} for lv in LEVELS},
     **{f"latent_{lv}": {"convention": f"autoencoder latent of each row of feat_{lv}"} for lv in LEVELS},
 }
