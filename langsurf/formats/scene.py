@@ -12,7 +12,8 @@ Conventions
   files written before it existed, or scenes written without digests, load as before and are not checked.
 
 HDF5 layout (FORMAT_VERSION 1)
-    attrs     format="langsurf.scene", format_version, image_dir, tool_version, created, inputs, options
+    attrs     format="langsurf.scene", format_version, image_dir, tool_version, created, inputs, options,
+              mean_reprojection_error (px, COLMAP's mean over all observations; NaN if unknown; optional)
     cameras/  model [K] str, size [K, 2] int32 (width, height), intrinsics [K, 4] f64 (fx, fy, cx, cy),
               distortion [K, 5] f64
     images/   name [N] str, camera [N] int32 (index into cameras), R [N, 3, 3] f64, t [N, 3] f64,
@@ -107,6 +108,7 @@ class Scene:
     image_dir: str = "images"  # relative to the folder holding scene.h5
     center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [3]
     scale: float = 1.0
+    mean_reprojection_error: float = float("nan")  # px, over all observations of the points; NaN if unknown
     provenance: dict[str, Any] = field(default_factory=dict)  # filled on read: inputs, options, tool_version
 
     def image_path(self, root: str | os.PathLike, index: int) -> Path:
@@ -162,7 +164,8 @@ def write(path: str | os.PathLike, scene: Scene, inputs: dict[str, str] | None =
     scene.validate(str(path))
     str_dtype = h5py.string_dtype()
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        write_attrs(f, {"format": KIND, "format_version": FORMAT_VERSION, "image_dir": scene.image_dir})
+        write_attrs(f, {"format": KIND, "format_version": FORMAT_VERSION, "image_dir": scene.image_dir,
+                        "mean_reprojection_error": float(scene.mean_reprojection_error)})
         write_attrs(f, provenance(inputs, options))
         g = f.create_group("cameras")
         g["model"] = np.array([c.model for c in scene.cameras], dtype=str_dtype)
@@ -213,6 +216,7 @@ def read(path: str | os.PathLike) -> Scene:
             image_dir=str(f.attrs["image_dir"]),
             center=np.asarray(norm["center"], dtype=np.float64),
             scale=float(norm["scale"]),
+            mean_reprojection_error=float(f.attrs.get("mean_reprojection_error", np.nan)),
             provenance={
                 "tool_version": str(f.attrs.get("tool_version", "")),
                 "created": str(f.attrs.get("created", "")),

@@ -118,7 +118,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     options = config.recorded(source)
     if existing is not None and (done := _up_to_date(existing, scene_path, inputs, options, digest)) is not None:
         return ColmapResult(
-            scene_path, source, len(image_files), len(done.images), len(done.points_xyz), _nanmean(done.points_error),
+            scene_path, source, len(image_files), len(done.images), len(done.points_xyz), done.mean_reprojection_error,
             time.perf_counter() - start, up_to_date=True,
         )
     if source == "photos" and previous != "photos" and colmap_model.find_model(data_dir) and not config.force:
@@ -146,7 +146,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
         scene_format.write(scene_path, scene, inputs=inputs, options=options)
         progress("write scene", 1, 1)
     return ColmapResult(
-        scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), imported.mean_reprojection_error,
+        scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), scene.mean_reprojection_error,
         time.perf_counter() - start, skipped=imported.skipped, notes=imported.notes,
     )
 
@@ -429,10 +429,5 @@ def _scene(imported: ImportedScene, data_dir: Path, work: Path, digest: Callable
     images = [dataclasses.replace(im, sha256=digest(image_dir / im.name)) for im in imported.images]
     return Scene(
         imported.cameras, images, imported.points_xyz, imported.points_rgb, imported.points_error,
-        image_dir=rel.as_posix(), center=center, scale=scale,
+        image_dir=rel.as_posix(), center=center, scale=scale, mean_reprojection_error=imported.mean_reprojection_error,
     )
-
-
-def _nanmean(values: np.ndarray) -> float:
-    finite = values[np.isfinite(values)]
-    return float(finite.mean()) if len(finite) else float("nan")
