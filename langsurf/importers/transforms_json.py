@@ -194,9 +194,9 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
         images.append(PosedImage(image.relative_to(source_dir).as_posix(), camera_index(cameras, camera), R, t))
     image_dir = source_dir
     notes = []
-    with_alpha = sum(_has_alpha(source_dir / im.name) for im in images)
+    with_alpha = {im.name for im in images if _has_alpha(source_dir / im.name)}
     if with_alpha:
-        notes.append(f"{path.name}: the alpha of {with_alpha} images is composited onto black (train with --background black)")
+        notes.append(f"{path.name}: the alpha of {len(with_alpha)} images is composited onto black (train with --background black)")
     if path.name == BLENDER_FILENAME:
         held_out = [p.name for p in (data_dir / "transforms_val.json", data_dir / "transforms_test.json") if p.is_file()]
         if held_out:
@@ -206,7 +206,7 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
         notes.append(f"{path.name}: mask_path of {masked} frames is not used: every pixel is trained on")
     if any(c.model == "OPENCV" for c in cameras) or with_alpha:
         image_dir = work_dir / "undistorted" / "images"
-        cameras = _undistort(source_dir, image_dir, cameras, images)
+        cameras = _undistort(source_dir, image_dir, cameras, images, with_alpha)
     images.sort(key=lambda i: i.name)
     xyz, rgb, err = _points(data_dir, path, meta, world)
     return ImportedScene("transforms", cameras, images, image_dir, xyz, rgb, err, skipped=skipped, found=len(meta["frames"]), notes=notes)
@@ -227,8 +227,9 @@ def _composite(img: np.ndarray) -> np.ndarray:
     return np.round(img[..., :3] * alpha).astype(img.dtype)
 
 
-def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: list[PosedImage]) -> list[Camera]:
-    """Write undistorted copies of the images, alpha composited onto black; return the pinhole cameras they now have."""
+def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: list[PosedImage], with_alpha: set[str]) -> list[Camera]:
+    """Write undistorted copies of the images, those named in `with_alpha` composited onto black; return the
+    pinhole cameras they now have."""
     pinhole = []
     maps = []
     for c in cameras:
@@ -244,7 +245,7 @@ def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: l
         src, dst = source_dir / im.name, out_dir / im.name
         dst.parent.mkdir(parents=True, exist_ok=True)
         c = cameras[im.camera]
-        if maps[im.camera] is None and not _has_alpha(src):
+        if maps[im.camera] is None and im.name not in with_alpha:
             dst.write_bytes(src.read_bytes())
             continue
         img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
