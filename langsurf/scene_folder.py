@@ -63,12 +63,27 @@ def flat_name(image_name: str) -> str:
     return Path(image_name).with_suffix("").as_posix().replace("/", "__")
 
 
+# The one orientation rule of every stage is COLMAP's: pixels as stored, the EXIF orientation tag ignored
+# (COLMAP's feature extractor and undistorter read them so), so a rotated phone JPEG has one size in colmap,
+# train, render and extract-hcam. Rotate such photos upright before `langsurf colmap` if that matters.
+_AS_STORED = cv2.IMREAD_IGNORE_ORIENTATION
+
+
 def read_image(path: Path, max_size: int = 0) -> np.ndarray:
-    """[H, W, 3] uint8 RGB, downscaled (area filter) so that its longest side is at most `max_size` (0 = any)."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """[H, W, 3] uint8 RGB, downscaled (area filter) so that its longest side is at most `max_size` (0 = any);
+    EXIF orientation ignored (see _AS_STORED)."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | _AS_STORED)
     if bgr is None:
-        raise LangsurfError(f"{path}: not a readable image")
+        raise LangsurfError(f"{path}: not a readable image; remove or replace it")
     return cv2.cvtColor(fit_within(bgr, max_size), cv2.COLOR_BGR2RGB)
+
+
+def read_pixels(path: Path) -> np.ndarray:
+    """An image as stored: [H, W] or [H, W, C] (BGR, BGRA), its bit depth kept; EXIF orientation ignored."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | _AS_STORED)
+    if img is None:
+        raise LangsurfError(f"{path}: not a readable image; remove or replace it")
+    return img
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:

@@ -58,7 +58,7 @@ def test_zero_byte_image(tmp_path, monkeypatch, capsys) -> None:
 def test_unreadable_image(tmp_path, monkeypatch, capsys) -> None:
     write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
     (tmp_path / "images" / "c.jpg").write_bytes(b"this is not a jpeg at all" * 10)
-    expect_bad_input(monkeypatch, capsys, tmp_path, "c.jpg: unreadable image")
+    expect_bad_input(monkeypatch, capsys, tmp_path, "c.jpg: not a readable image; remove or replace it")
 
 
 def test_mixed_sizes_with_single_camera(tmp_path, monkeypatch, capsys) -> None:

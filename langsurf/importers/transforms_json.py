@@ -38,6 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import ply
 from langsurf.formats.scene import Camera, PosedImage
@@ -141,10 +142,7 @@ def _intrinsics(path: Path, meta: dict[str, Any], frame: dict[str, Any], index: 
     if model not in SUPPORTED_MODELS:
         raise LangsurfError(f"{path}: camera_model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
     if d["w"] is None or d["h"] is None:
-        img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise LangsurfError(f"{image}: unreadable image")
-        d["h"], d["w"] = img.shape[:2]
+        d["h"], d["w"] = scene_folder.read_pixels(image).shape[:2]
     w, h = int(d["w"]), int(d["h"])
     if d["fl_x"] is None and d["camera_angle_x"] is None:
         raise LangsurfError(f"{path}: missing key 'fl_x' (or 'camera_angle_x') for frame {index}")
@@ -215,8 +213,8 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
 def _has_alpha(path: Path) -> bool:
     if path.suffix.lower() not in (".png", ".tif", ".tiff"):
         return False
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-    return img is not None and img.ndim == 3 and img.shape[2] == 4
+    img = scene_folder.read_pixels(path)
+    return img.ndim == 3 and img.shape[2] == 4
 
 
 def _composite(img: np.ndarray) -> np.ndarray:
@@ -248,9 +246,7 @@ def _undistort(source_dir: Path, out_dir: Path, cameras: list[Camera], images: l
         if maps[im.camera] is None and im.name not in with_alpha:
             dst.write_bytes(src.read_bytes())
             continue
-        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise LangsurfError(f"{src}: unreadable image")
+        img = scene_folder.read_pixels(src)
         if img.shape[:2] != (c.height, c.width):
             raise LangsurfError(f"{src}: image is {img.shape[1]}x{img.shape[0]} but transforms.json says {c.width}x{c.height}")
         img = _composite(img)

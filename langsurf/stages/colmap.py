@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
-import cv2
 import h5py
 import numpy as np
 import pycolmap
@@ -235,9 +234,7 @@ def _read_sizes(paths: list[Path], progress: Progress) -> dict[Path, tuple[int, 
     for i, path in enumerate(paths):
         if path.stat().st_size == 0:
             raise LangsurfError(f"{path}: empty (zero-byte) image file; remove or replace it")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise LangsurfError(f"{path}: unreadable image; remove or replace it")
+        img = scene_folder.read_pixels(path)
         sizes[path] = (img.shape[1], img.shape[0])
         progress("read images", i + 1, len(paths))
     return sizes
