@@ -23,6 +23,7 @@ def train(
     scene: SceneOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="PLY to write (default DATA/stage1.ply); the checkpoint goes beside it (.ckpt).")] = None,
     test_scene: TestSceneOpt = None,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start from this 3DGS PLY instead of scene.h5's sparse points: graphdeco's point_cloud.ply, gsplat's or a langsurf stage PLY (SH degree 0-3, the world frame of scene.h5).")] = None,
     iterations: Annotated[Optional[int], typer.Option("--iterations", help="Training iterations. Default scales to the scene for a CPU: 180 per training view, within 2000-7000. The paper's stage 1 (GPU): 7000.")] = None,
     downscale: DownscaleOpt = None,
     eval_split: EvalSplitOpt = EvalSplit(_D.eval_split),
@@ -60,7 +61,7 @@ def train(
         l1_weight=l1_weight, ssim_weight=ssim_weight, flatten_weight=flatten_weight, background=optional_value(background) or _D.background,
         save_every=save_every, eval_every=eval_every, backend=backend,
     )
-    paths = TrainPaths(scene=scene or data / scene_folder.SCENE, out=out or data / scene_folder.stage_ply(stage), test_scene=test_scene)
+    paths = TrainPaths(scene=scene or data / scene_folder.SCENE, out=out or data / scene_folder.stage_ply(stage), test_scene=test_scene, init=init)
     with progress_display(quiet) as progress:
         result = run_train(paths, config, progress, resume=resume, force=force)
     if result.up_to_date and not as_json:

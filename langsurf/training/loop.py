@@ -46,6 +46,7 @@ class TrainPaths:
     scene: Path  # scene.h5; its images are found relative to its folder
     out: Path  # the PLY to write (stageN.ply); the checkpoint goes beside it (.ckpt)
     test_scene: Path | None = None  # a second scene.h5 in the same world frame whose images are all test views
+    init: Path | None = None  # a 3DGS PLY (graphdeco's or langsurf's, same world frame) to start from, not scene.h5's points
 
     @property
     def checkpoint(self) -> Path:

@@ -10,16 +10,20 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+import numpy as np
 import torch
 from torch import Tensor
 
 from langsurf import scene_folder
+from langsurf.errors import LangsurfError
+from langsurf.formats import gaussians as ply_format
+from langsurf.formats.common import file_digest
 from langsurf.scene_folder import View
 from langsurf.splat import losses
 from langsurf.splat.densify import DensifyStrategy
 from langsurf.splat.gaussians import Gaussians, init_from_points
 from langsurf.splat.rasterize import RenderOutput
-from langsurf.training.common import background_tensor, load_training_views, render_view
+from langsurf.training.common import background_tensor, data_to_gaussians, load_training_views, render_view
 from langsurf.training.loop import Setup, TrainPaths
 
 
@@ -99,11 +103,17 @@ class Stage1:
     def __init__(self, config: TrainConfig) -> None:
         self.config = config
         self.densify: DensifyStrategy | None = None
+        self.init: ply_format.GaussianData | None = None  # the --init PLY
 
     def setup(self, paths: TrainPaths) -> Setup:
         scene = scene_folder.read_scene(paths.scene)
         downscale = scene_folder.scene_downscale(scene, self.config.downscale)
         train_views, test_views, inputs = load_training_views(paths.scene, scene, paths.test_scene, downscale, self.config.eval_split)
+        if paths.init is not None:
+            if paths.init.resolve() == paths.out.resolve():
+                raise LangsurfError(f"--init {paths.init} is the PLY this run writes; pass another --out (or copy the file first)")
+            self.init = ply_format.read(paths.init)
+            inputs = {**inputs, "init": file_digest(paths.init)}
         w, h = train_views[0].camera.width, train_views[0].camera.height
         cfg = dataclasses.replace(self.config.resolve(len(train_views), w, h), downscale=downscale)
         assert cfg.iterations is not None  # filled by resolve()
@@ -125,6 +135,8 @@ class Stage1:
 
     def init_gaussians(self) -> Gaussians:
         cfg, center, radius = self.config, self.scene.center, self.extent
+        if self.init is not None:
+            return data_to_gaussians(with_sh_degree(self.init, cfg.sh_degree))
         return init_from_points(self.scene.points_xyz, self.scene.points_rgb, cfg.sh_degree, cfg.init_opacity,
                                 bounds=(center - radius, center + radius), random_points=cfg.random_points, seed=cfg.seed,
                                 orient=cfg.flatten_weight > 0)
@@ -138,8 +150,10 @@ class Stage1:
                 group["lr"] = position_lr(self.config, self.extent, iteration)
 
     def sh_degree(self, iteration: int) -> int:
+        """The ramp 0, 1, ... every sh_every iterations; from an --init PLY it starts at that PLY's degree."""
         assert self.config.sh_every is not None
-        return min(iteration // self.config.sh_every, self.config.sh_degree)
+        start = self.init.sh_degree if self.init is not None else 0
+        return min(max(start, iteration // self.config.sh_every), self.config.sh_degree)
 
     def render(self, g: Gaussians, view: View, iteration: int) -> RenderOutput:
         return render_view(g, view.camera, self.sh_degree(iteration), self.background, self.config.backend)
@@ -147,3 +161,12 @@ class Stage1:
     def loss(self, g: Gaussians, view: View, out: RenderOutput, iteration: int) -> Tensor:
         loss, _ = losses.photometric_loss(out.color, view.image, g.scales, self.scene.scale, self.loss_config)
         return loss
+
+
+def with_sh_degree(data: ply_format.GaussianData, degree: int) -> ply_format.GaussianData:
+    """The RGB Gaussians of `data` with `degree` SH bands: higher coefficients cut, missing ones zero; stage 1
+    trains no language features, so they are dropped."""
+    k = (degree + 1) ** 2 - 1
+    rest = data.sh_rest[:, :k]
+    rest = np.concatenate([rest, np.zeros((len(data), k - rest.shape[1], 3), rest.dtype)], axis=1)
+    return dataclasses.replace(data, sh_rest=rest, features={})
