@@ -127,11 +127,11 @@ def test_damaged_scene_h5_is_replaced_only_with_force(tmp_path, monkeypatch, cap
     )
     assert path.read_bytes() == junk
     code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json", "--force")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written", err
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False, err
     assert len(scene_format.read(path).images) == 3
     # A valid scene.h5 of an unknown format version is refused the same way; a valid one is still up to date.
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"].startswith("up to date")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is True
     with h5py.File(path, "r+") as f:
         f.attrs["format_version"] = 99
     expect_bad_input(
@@ -155,7 +155,7 @@ def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch,
     code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json")
     assert code == 0, err
     first = json.loads(out.strip().splitlines()[-1])
-    assert (first["source"], first["images"], first["registered"], first["status"]) == ("strecha", 3, 3, "written")
+    assert (first["source"], first["images"], first["registered"], first["up_to_date"]) == ("strecha", 3, 3, False)
     assert {"images", "registered", "points", "mean_reprojection_error", "seconds"} <= first.keys()
     assert "extract features" in err  # progress lines on stderr
     scene = scene_format.read(tmp_path / "scene.h5")
@@ -163,19 +163,19 @@ def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch,
     assert scene.provenance["options"]["source"] == "strecha"
 
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"].startswith("up to date")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is True
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet", "--force")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False
     # A changed input (one image) makes the scene stale.
     cv2.imwrite(str(tmp_path / "images" / "0000.jpg"), np.full((48, 64, 3), 7, np.uint8))
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False
     # A scene.h5 without image digests (an older one) cannot be checked: it is remade, with digests.
     scene = scene_format.read(tmp_path / "scene.h5")
     undigested = dataclasses.replace(scene, images=[dataclasses.replace(im, sha256=None) for im in scene.images])
     scene_format.write(tmp_path / "scene.h5", undigested, scene.provenance["inputs"], scene.provenance["options"])
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False
     assert all(im.sha256 for im in scene_format.read(tmp_path / "scene.h5").images)
 
 

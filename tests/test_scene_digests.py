@@ -101,5 +101,5 @@ def test_undistorted_copies_are_digested_and_a_changed_copy_is_redone(tmp_path, 
     line = error_line(*langsurf(monkeypatch, capsys, "extract-hcam", str(tmp_path), "--quiet")[::2])
     assert "undistorted/images/f01.png is not what" in line
     code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written", err
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False, err
     assert copies[1].read_bytes() == good

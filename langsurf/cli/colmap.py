@@ -75,7 +75,7 @@ def colmap(
     summary = {
         "scene": result.scene_path,
         "source": result.source,
-        "status": "up to date (use --force to redo)" if result.up_to_date else "written",
+        "up_to_date": result.up_to_date,
         "images": result.images,
         "registered": result.registered,
         "skipped": result.skipped,

@@ -146,10 +146,16 @@ def print_view_rows(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[s
 
 
 def print_summary(title: str, summary: Mapping[str, Any], as_json: bool) -> None:
-    """Close a command: a short table for people, or one JSON object as the last line of stdout."""
+    """Close a command: a short table for people, or one JSON object as the last line of stdout.
+
+    Field names are shared (docs/artifacts.md lists them): `up_to_date` (a boolean: nothing was redone),
+    `seconds`, the written artifact under its kind (`scene`, `hcam`, `autoencoder`, `ply`) or `out` for a folder;
+    a float that is unknown (NaN) is null in the JSON."""
     if as_json:
         print(json.dumps(_jsonable(summary)), flush=True)
         return
+    if summary.get("up_to_date") is True:
+        print("up to date (same inputs and options): nothing was redone; use --force to redo")
     print(title)
     width = max((len(k) for k in summary), default=0)
     for key, value in summary.items():

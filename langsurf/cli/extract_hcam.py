@@ -30,7 +30,7 @@ def extract_hcam(
         result = run_extract_hcam(data, config, progress)
     summary = {
         "hcam": result.path,
-        "status": "up to date" if result.up_to_date else "written",
+        "up_to_date": result.up_to_date,
         "images": result.images,
         "computed": result.computed,
         "reused": result.reused,

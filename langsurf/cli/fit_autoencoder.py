@@ -33,7 +33,7 @@ def fit_autoencoder(
     summary = {
         "autoencoder": r.path,
         "hcam": r.hcam_path,
-        "status": "up to date" if r.up_to_date else "written",
+        "up_to_date": r.up_to_date,
         "segments": r.segments,
         "heldout_segments": r.heldout_segments,
         "epochs": r.epochs,

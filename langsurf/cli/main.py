@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 
 import typer
@@ -14,7 +15,8 @@ app = typer.Typer(
     name="langsurf",
     help="LangSurf: photos -> Gaussians with language features on object surfaces -> text queries in 2D and 3D.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish, PowerShell
+    rich_markup_mode=None,  # click's plain help: flags shown as flags, choices listed (typer's rich help shows <bool>)
     pretty_exceptions_show_locals=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -48,17 +50,29 @@ app.command("info")(info.info)
 
 
 def main() -> None:
-    """Run the CLI: bad input is one line on stderr and exit code 2, Ctrl-C says what was kept (exit 130); a bug
-    keeps its traceback (exit 1)."""
+    """Run the CLI: bad input (a LangsurfError, or an option click refuses) is one line on stderr and exit code 2,
+    Ctrl-C says what was kept (exit 130); a bug keeps its traceback (exit 1). With --json the failure is also one
+    JSON object, {"error": ..., "exit_code": ...}, as the last line of stdout, so scripts parse every outcome."""
     keep_freed_memory()
+    as_json = "--json" in sys.argv[1:]
     try:
-        app(standalone_mode=True)
+        code = app(standalone_mode=False)
+    except typer.TyperException as e:  # an option or argument click refuses: its usage message
+        e.show()  # type: ignore[attr-defined]  # typer raises its vendored click's ClickException, which has show()
+        _fail(e.format_message(), e.exit_code, as_json)
     except LangsurfError as e:
         print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except Interrupted as e:  # typer turns a bare KeyboardInterrupt into a silent exit 130: stages raise this
-        print(f"interrupted: {e}", file=sys.stderr)
-        sys.exit(130)
+        _fail(str(e), 2, as_json)
+    except (Interrupted, typer.Abort) as e:  # stages raise Interrupted on Ctrl-C; click's Abort elsewhere
+        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        _fail(f"interrupted: {e}" if str(e) else "interrupted", 130, as_json)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _fail(message: str, code: int, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps({"error": message, "exit_code": code}), flush=True)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ def synth(
     summary = {
         "out": str(out),
         "views": result.views,
-        "size": f"{width}x{height}",
+        "image_size": f"{width}x{height}",
         "objects": len(result.instances),
         "categories": result.categories,
         "instances": [f"{i.category} {i.primitive}" for i in result.instances],

@@ -64,13 +64,11 @@ def train(
     paths = TrainPaths(scene=scene or data / scene_folder.SCENE, out=out or data / scene_folder.stage_ply(stage), test_scene=test_scene, init=init)
     with progress_display(quiet) as progress:
         result = run_train(paths, config, progress, resume=resume, force=force)
-    if result.up_to_date and not as_json:
-        print(f"{result.ply} is up to date (same inputs and options); use --force to train again")
     summary = {
         "ply": result.ply, "checkpoint": result.checkpoint, "up_to_date": result.up_to_date,
         "iterations": result.iterations, "seconds": round(result.seconds, 2), "cpu_seconds": round(result.cpu_seconds, 2), "gaussians": result.gaussians,
         "train_psnr": result.train_psnr, "test_psnr": result.test_psnr, "test_ssim": result.test_ssim,
-        "train_views": result.train_views, "test_views": result.test_views, "resolution": f"{result.width}x{result.height}",
+        "train_views": result.train_views, "test_views": result.test_views, "image_size": f"{result.width}x{result.height}",
         "ms_per_iteration": {k: round(1000 * v, 2) for k, v in result.timing.items()},
     }
     print_summary(f"stage {stage} training", summary, as_json)
