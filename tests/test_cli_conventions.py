@@ -35,6 +35,7 @@ def test_help_shows_flags_as_flags_and_lists_choices(monkeypatch, capsys) -> Non
         assert re.search(r"^\s+--json\s{2,}", text, re.M) or command in ("synth", "models"), command
     assert "--force " in texts["colmap"] and "--single-camera / --per-image-camera" in texts["colmap"]
     assert "<black|white>" in texts["train"] and "<every8|none>" in texts["train"]
+    assert "<auto|cpu|torch|gsplat>" in texts["train"] and "<auto|photos|colmap|transforms|strecha>" in texts["colmap"]
 
 
 def test_shell_completion_is_offered(monkeypatch, capsys) -> None:

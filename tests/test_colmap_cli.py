@@ -13,6 +13,7 @@ import pytest
 from langsurf.cli.main import main
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
+from langsurf.stages.colmap import ColmapConfig, run_colmap
 from tests.test_import import make_transforms, write_images, write_strecha
 
 
@@ -87,9 +88,16 @@ def test_sfm_that_registers_nothing(tmp_path, monkeypatch, capsys) -> None:
 
 
 def test_unknown_option_values(tmp_path, monkeypatch, capsys) -> None:
+    """The CLI refuses them with click's usage message, which names the choices; a Python caller gets the
+    stage's LangsurfError."""
     write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
-    expect_bad_input(monkeypatch, capsys, tmp_path, "--matcher 'vocab'", "--matcher", "vocab")
-    expect_bad_input(monkeypatch, capsys, tmp_path, "--from 'nerf'", "--from", "nerf")
+    before = contents(tmp_path)
+    for option, value in (("--matcher", "vocab"), ("--from", "nerf")):
+        code, _, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", option, value)
+        assert code == 2 and f"Invalid value for '{option}'" in err and "'auto'" in err, err
+    assert contents(tmp_path) == before
+    with pytest.raises(LangsurfError, match="--matcher 'vocab' is not one of auto, exhaustive"):
+        run_colmap(tmp_path, ColmapConfig(matcher="vocab"))
 
 
 def test_existing_model_is_not_replaced_by_sfm_without_force(tmp_path, monkeypatch, capsys) -> None:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
 from langsurf.cli.common import DataArg, ForceOpt, JsonOpt, QuietOpt, print_summary, progress_display
-from langsurf.stages.colmap import ColmapConfig, run_colmap
+from langsurf.stages.colmap import MAPPERS, MATCHERS, SFM_CAMERA_MODELS, SOURCES, ColmapConfig, run_colmap
 
 _DEFAULTS = ColmapConfig()
 
@@ -17,7 +17,7 @@ _DEFAULTS = ColmapConfig()
 def colmap(
     data: DataArg = Path("."),
     source: Annotated[
-        str,
+        Literal[SOURCES],
         typer.Option(
             "--from",
             help="Where the poses come from: auto (sparse/0 -> colmap, transforms.json -> transforms, *.camera -> "
@@ -26,18 +26,18 @@ def colmap(
         ),
     ] = _DEFAULTS.source,
     matcher: Annotated[
-        str,
+        Literal[MATCHERS],
         typer.Option(
             help="Feature matching: auto (exhaustive up to 150 images, sequential beyond), exhaustive, sequential "
             "(video-like order), spatial (needs GPS priors in the images).",
         ),
     ] = _DEFAULTS.matcher,
     mapper: Annotated[
-        str,
+        Literal[MAPPERS],
         typer.Option(help="SfM mapper: incremental (robust) or global (GLOMAP-style; faster, can fail silently on hard sets)."),
     ] = _DEFAULTS.mapper,
     camera_model: Annotated[
-        str,
+        Literal[SFM_CAMERA_MODELS],
         typer.Option(help="COLMAP camera model SfM estimates (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV); the output is undistorted to PINHOLE."),
     ] = _DEFAULTS.camera_model,
     single_camera: Annotated[

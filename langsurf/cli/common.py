@@ -10,12 +10,13 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any, Literal, Optional
 
 import typer
 
 from langsurf import scene_folder
 from langsurf.progress import Progress
+from langsurf.splat.rasterize import BACKENDS
 
 DataArg = Annotated[
     Path,
@@ -25,7 +26,7 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object wit
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Redo the stage even if its artifact is up to date.")]
 BackendOpt = Annotated[
-    str,
+    Literal[BACKENDS],
     typer.Option(
         "--backend",
         help="Rasterizer: auto (gsplat on CUDA, else the compiled CPU kernel, else the PyTorch reference), cpu, torch, gsplat.",
