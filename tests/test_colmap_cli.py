@@ -13,6 +13,7 @@ import pytest
 from langsurf.cli.main import main
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
+from langsurf.stages.colmap import ColmapConfig, run_colmap
 from tests.test_import import make_transforms, write_images, write_strecha
 
 
@@ -58,7 +59,7 @@ def test_zero_byte_image(tmp_path, monkeypatch, capsys) -> None:
 def test_unreadable_image(tmp_path, monkeypatch, capsys) -> None:
     write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
     (tmp_path / "images" / "c.jpg").write_bytes(b"this is not a jpeg at all" * 10)
-    expect_bad_input(monkeypatch, capsys, tmp_path, "c.jpg: unreadable image")
+    expect_bad_input(monkeypatch, capsys, tmp_path, "c.jpg: not a readable image; remove or replace it")
 
 
 def test_mixed_sizes_with_single_camera(tmp_path, monkeypatch, capsys) -> None:
@@ -87,9 +88,16 @@ def test_sfm_that_registers_nothing(tmp_path, monkeypatch, capsys) -> None:
 
 
 def test_unknown_option_values(tmp_path, monkeypatch, capsys) -> None:
+    """The CLI refuses them with click's usage message, which names the choices; a Python caller gets the
+    stage's LangsurfError."""
     write_images(tmp_path / "images", ["a.png", "b.png"], 32, 24)
-    expect_bad_input(monkeypatch, capsys, tmp_path, "--matcher 'vocab'", "--matcher", "vocab")
-    expect_bad_input(monkeypatch, capsys, tmp_path, "--from 'nerf'", "--from", "nerf")
+    before = contents(tmp_path)
+    for option, value in (("--matcher", "vocab"), ("--from", "nerf")):
+        code, _, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", option, value)
+        assert code == 2 and f"Invalid value for '{option}'" in err and "'auto'" in err, err
+    assert contents(tmp_path) == before
+    with pytest.raises(LangsurfError, match="--matcher 'vocab' is not one of auto, exhaustive"):
+        run_colmap(tmp_path, ColmapConfig(matcher="vocab"))
 
 
 def test_existing_model_is_not_replaced_by_sfm_without_force(tmp_path, monkeypatch, capsys) -> None:
@@ -127,11 +135,11 @@ def test_damaged_scene_h5_is_replaced_only_with_force(tmp_path, monkeypatch, cap
     )
     assert path.read_bytes() == junk
     code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json", "--force")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written", err
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False, err
     assert len(scene_format.read(path).images) == 3
     # A valid scene.h5 of an unknown format version is refused the same way; a valid one is still up to date.
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet", "--json")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"].startswith("up to date")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is True
     with h5py.File(path, "r+") as f:
         f.attrs["format_version"] = 99
     expect_bad_input(
@@ -155,7 +163,7 @@ def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch,
     code, out, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json")
     assert code == 0, err
     first = json.loads(out.strip().splitlines()[-1])
-    assert (first["source"], first["images"], first["registered"], first["status"]) == ("strecha", 3, 3, "written")
+    assert (first["source"], first["images"], first["registered"], first["up_to_date"]) == ("strecha", 3, 3, False)
     assert {"images", "registered", "points", "mean_reprojection_error", "seconds"} <= first.keys()
     assert "extract features" in err  # progress lines on stderr
     scene = scene_format.read(tmp_path / "scene.h5")
@@ -163,19 +171,19 @@ def test_import_then_rerun_is_up_to_date_and_force_redoes(tmp_path, monkeypatch,
     assert scene.provenance["options"]["source"] == "strecha"
 
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"].startswith("up to date")
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is True
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet", "--force")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False
     # A changed input (one image) makes the scene stale.
     cv2.imwrite(str(tmp_path / "images" / "0000.jpg"), np.full((48, 64, 3), 7, np.uint8))
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False
     # A scene.h5 without image digests (an older one) cannot be checked: it is remade, with digests.
     scene = scene_format.read(tmp_path / "scene.h5")
     undigested = dataclasses.replace(scene, images=[dataclasses.replace(im, sha256=None) for im in scene.images])
     scene_format.write(tmp_path / "scene.h5", undigested, scene.provenance["inputs"], scene.provenance["options"])
     code, out, _ = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--json", "--quiet")
-    assert code == 0 and json.loads(out.strip().splitlines()[-1])["status"] == "written"
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["up_to_date"] is False
     assert all(im.sha256 for im in scene_format.read(tmp_path / "scene.h5").images)
 
 

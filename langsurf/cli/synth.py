@@ -43,7 +43,7 @@ def synth(
     summary = {
         "out": str(out),
         "views": result.views,
-        "size": f"{width}x{height}",
+        "image_size": f"{width}x{height}",
         "preset": preset,
         "objects": len(result.instances),
         "categories": result.categories,

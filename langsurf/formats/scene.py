@@ -12,13 +12,16 @@ Conventions
   files written before it existed, or scenes written without digests, load as before and are not checked.
 
 HDF5 layout (FORMAT_VERSION 1)
-    attrs     format="langsurf.scene", format_version, image_dir, tool_version, created, inputs, options
+    attrs     format="langsurf.scene", format_version, image_dir, tool_version, created, inputs, options,
+              mean_reprojection_error (px, COLMAP's mean over all observations; NaN if unknown; optional)
     cameras/  model [K] str, size [K, 2] int32 (width, height), intrinsics [K, 4] f64 (fx, fy, cx, cy),
               distortion [K, 5] f64
     images/   name [N] str, camera [N] int32 (index into cameras), R [N, 3, 3] f64, t [N, 3] f64,
               sha256 [N] str (optional: hex sha256 of each image file, "" where unknown)
     points/   xyz [P, 3] f64, rgb [P, 3] uint8, error [P] f32 (reprojection error in px, NaN if unknown)
     normalization/  attrs center [3] f64, scale f64
+Every dataset (and the normalisation group) carries `convention` (and `units` where it has any) attributes
+saying the above (DESCRIPTIONS), so the file explains itself in h5dump, h5py and `langsurf info`.
 """
 
 from __future__ import annotations
@@ -34,11 +37,27 @@ import h5py
 import numpy as np
 
 from langsurf.errors import LangsurfError, listing
-from langsurf.formats.common import atomic_path, file_digest, open_h5, provenance, read_json_attr, write_attrs
+from langsurf.formats.common import atomic_path, describe, file_digest, open_h5, provenance, read_json_attr, write_attrs
 
 KIND = "langsurf.scene"
 FORMAT_VERSION = 1
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+_AXES = "OpenCV/COLMAP camera axes: x right, y down, z forward"
+DESCRIPTIONS = {
+    "cameras/model": {"convention": "COLMAP camera model name; PINHOLE after langsurf colmap undistorted the images"},
+    "cameras/size": {"convention": "width, height", "units": "px"},
+    "cameras/intrinsics": {"convention": "fx, fy, cx, cy (COLMAP: the top-left pixel's centre is at 0.5, 0.5)", "units": "px"},
+    "cameras/distortion": {"convention": "OpenCV order k1, k2, p1, p2, k3; zeros for PINHOLE"},
+    "images/name": {"convention": "image path relative to the file attribute image_dir"},
+    "images/camera": {"convention": "0-based index into the rows of cameras/*"},
+    "images/R": {"convention": f"world-to-camera rotation, {_AXES}: x_cam = R @ x_world + t"},
+    "images/t": {"convention": f"world-to-camera translation, {_AXES}: x_cam = R @ x_world + t", "units": "world units of the input poses"},
+    "images/sha256": {"convention": "hex sha256 of the image file image_dir/name; empty where unknown"},
+    "points/xyz": {"convention": "sparse points in the world frame of the input poses", "units": "world units of the input poses"},
+    "points/rgb": {"convention": "sRGB colour, 0-255"},
+    "points/error": {"convention": "reprojection error; NaN where unknown", "units": "px"},
+    "normalization": {"convention": "x_normalised = (x_world - center) * scale, about the unit sphere; internal thresholds only"},
+}
 
 
 @dataclass
@@ -89,6 +108,7 @@ class Scene:
     image_dir: str = "images"  # relative to the folder holding scene.h5
     center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [3]
     scale: float = 1.0
+    mean_reprojection_error: float = float("nan")  # px, over all observations of the points; NaN if unknown
     provenance: dict[str, Any] = field(default_factory=dict)  # filled on read: inputs, options, tool_version
 
     def image_path(self, root: str | os.PathLike, index: int) -> Path:
@@ -144,7 +164,8 @@ def write(path: str | os.PathLike, scene: Scene, inputs: dict[str, str] | None =
     scene.validate(str(path))
     str_dtype = h5py.string_dtype()
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        write_attrs(f, {"format": KIND, "format_version": FORMAT_VERSION, "image_dir": scene.image_dir})
+        write_attrs(f, {"format": KIND, "format_version": FORMAT_VERSION, "image_dir": scene.image_dir,
+                        "mean_reprojection_error": float(scene.mean_reprojection_error)})
         write_attrs(f, provenance(inputs, options))
         g = f.create_group("cameras")
         g["model"] = np.array([c.model for c in scene.cameras], dtype=str_dtype)
@@ -164,6 +185,7 @@ def write(path: str | os.PathLike, scene: Scene, inputs: dict[str, str] | None =
         g["error"] = np.asarray(scene.points_error, dtype=np.float32).reshape(-1)
         g = f.create_group("normalization")
         write_attrs(g, {"center": np.asarray(scene.center, dtype=np.float64), "scale": float(scene.scale)})
+        describe(f, DESCRIPTIONS)
 
 
 def read(path: str | os.PathLike) -> Scene:
@@ -194,6 +216,7 @@ def read(path: str | os.PathLike) -> Scene:
             image_dir=str(f.attrs["image_dir"]),
             center=np.asarray(norm["center"], dtype=np.float64),
             scale=float(norm["scale"]),
+            mean_reprojection_error=float(f.attrs.get("mean_reprojection_error", np.nan)),
             provenance={
                 "tool_version": str(f.attrs.get("tool_version", "")),
                 "created": str(f.attrs.get("created", "")),

@@ -3,13 +3,16 @@
 Sources (chosen by `ColmapConfig.source`, or detected in this order):
 - the previous run's source when DATA/scene.h5 came from SfM (so a rerun does not re-import its own model),
 - "colmap": a COLMAP model in DATA/sparse/0 (or DATA/sparse),
-- "transforms": DATA/transforms.json (nerfstudio / instant-ngp),
+- "transforms": DATA/transforms.json (nerfstudio / instant-ngp) or DATA/transforms_train.json (Blender),
 - "strecha": Strecha .camera files (DATA/gt_dense_cameras, DATA/cameras, DATA/images or DATA),
 - "photos": structure from motion with pycolmap on the CPU from DATA/images: SIFT features, matching,
   incremental (or global) mapping, the largest model kept, written as COLMAP binary to DATA/sparse/0.
 
 Every result is undistorted to pinhole cameras: the images then live in DATA/undistorted/images (scene.h5's
-image_dir points there) unless the source is pinhole already; scene.h5 records the digest of each image it
+image_dir points there) unless the source is pinhole already. DATA/undistorted/{images,sparse/0} is then a
+pinhole COLMAP model beside its images, as graphdeco's convert.py leaves a folder, for every source but a
+pinhole COLMAP model (whose DATA already is one): images already pinhole are hard-linked into it. It is what
+graphdeco's `train.py -s`, gsplat's and nerfstudio's COLMAP parsers read; scene.h5 records the digest of each image it
 points to, so later stages notice a photo replaced since. Imported scenes without sparse points get them
 by triangulating SIFT matches with the known poses. The work happens in a temporary folder inside DATA whose
 results are moved in at the end, so a failure leaves DATA as it was. An existing DATA/scene.h5 that is not a
@@ -30,7 +33,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
-import cv2
 import h5py
 import numpy as np
 import pycolmap
@@ -52,6 +54,7 @@ EXHAUSTIVE_MAX_IMAGES = 150  # "auto" matching: all pairs up to this many images
 FOCAL_RATIO_RANGE = (0.1, 10.0)  # plausible focal length / max(width, height); outside it the model is rejected
 SPARSE_DIR = "sparse/0"
 UNDISTORTED_DIR = "undistorted"
+EXPORTED_SOURCES = ("transforms", "strecha")  # imports that get undistorted/{images,sparse/0} written for other tools
 
 
 @dataclass
@@ -83,6 +86,7 @@ class ColmapResult:
     seconds: float
     skipped: int = 0  # posed frames whose image is missing
     up_to_date: bool = False  # nothing was redone
+    notes: list[str] = dataclasses.field(default_factory=list)  # what the import did not use or changed
 
 
 def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_progress) -> ColmapResult:
@@ -113,7 +117,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     options = config.recorded(source)
     if existing is not None and (done := _up_to_date(existing, scene_path, inputs, options, digest)) is not None:
         return ColmapResult(
-            scene_path, source, len(image_files), len(done.images), len(done.points_xyz), _nanmean(done.points_error),
+            scene_path, source, len(image_files), len(done.images), len(done.points_xyz), done.mean_reprojection_error,
             time.perf_counter() - start, up_to_date=True,
         )
     if source == "photos" and previous != "photos" and colmap_model.find_model(data_dir) and not config.force:
@@ -130,6 +134,8 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
             _check_imported(imported, sizes)
             if len(imported.points_xyz) == 0:
                 imported = _triangulate(imported, config, work, progress)
+            if source in EXPORTED_SOURCES:
+                colmap_model.export(imported, work / UNDISTORTED_DIR)
         progress("write scene", 0, 1)
         scene = _scene(imported, data_dir, work, digest)
         scene.validate(str(scene_path))
@@ -139,8 +145,8 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
         scene_format.write(scene_path, scene, inputs=inputs, options=options)
         progress("write scene", 1, 1)
     return ColmapResult(
-        scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), imported.mean_reprojection_error,
-        time.perf_counter() - start, skipped=imported.skipped,
+        scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), scene.mean_reprojection_error,
+        time.perf_counter() - start, skipped=imported.skipped, notes=imported.notes,
     )
 
 
@@ -182,7 +188,7 @@ def _detect(data_dir: Path, previous: str | None) -> str:
         return "photos"
     if colmap_model.find_model(data_dir) is not None:
         return "colmap"
-    if (data_dir / transforms_json.FILENAME).is_file():
+    if transforms_json.json_path(data_dir) is not None:
         return "transforms"
     if strecha.camera_files(data_dir):
         return "strecha"
@@ -211,6 +217,10 @@ def _up_to_date(
     same = scene.provenance["inputs"] == inputs and scene.provenance["options"] == options
     if not same or not (scene_path.parent / scene.image_dir).is_dir():
         return None
+    undistorted = scene_path.parent / UNDISTORTED_DIR
+    if options["source"] in EXPORTED_SOURCES or scene.image_dir == f"{UNDISTORTED_DIR}/images":
+        if colmap_model.find_model(undistorted) != undistorted / colmap_model.EXPORT_MODEL_DIR:
+            return None  # undistorted/sparse/0 removed, or the scene predates it
     for i, im in enumerate(scene.images):
         path = scene.image_path(scene_path.parent, i)
         if not (im.sha256 and path.is_file() and digest(path) == im.sha256):
@@ -224,9 +234,7 @@ def _read_sizes(paths: list[Path], progress: Progress) -> dict[Path, tuple[int, 
     for i, path in enumerate(paths):
         if path.stat().st_size == 0:
             raise LangsurfError(f"{path}: empty (zero-byte) image file; remove or replace it")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise LangsurfError(f"{path}: unreadable image; remove or replace it")
+        img = scene_folder.read_pixels(path)
         sizes[path] = (img.shape[1], img.shape[0])
         progress("read images", i + 1, len(paths))
     return sizes
@@ -379,25 +387,20 @@ def _triangulate(imported: ImportedScene, config: ColmapConfig, work: Path, prog
     # The model must use the database's image and camera ids; each image keeps its own database camera.
     by_name = {im.name: im for im in imported.images}
     posed = work / "posed"
-    posed.mkdir()
     db = pycolmap.Database.open(database)
     try:
-        rows = db.read_all_images()
-        cam_lines, image_lines = [], []
-        for row in rows:
+        cameras, images = {}, []
+        for row in db.read_all_images():
             im = by_name[row.name]
             cam = imported.cameras[im.camera]
             db_cam = db.read_camera(row.camera_id)
             db_cam.params = [cam.fx, cam.fy, cam.cx, cam.cy]
             db.update_camera(db_cam)
-            cam_lines.append(f"{row.camera_id} PINHOLE {cam.width} {cam.height} {_num(cam.fx, cam.fy, cam.cx, cam.cy)}")
-            qx, qy, qz, qw = pycolmap.Rotation3d(im.R).quat
-            image_lines.append(f"{row.image_id} {_num(qw, qx, qy, qz, *im.t)} {row.camera_id} {row.name}\n")
+            cameras[row.camera_id] = cam
+            images.append((row.image_id, dataclasses.replace(im, camera=row.camera_id)))
     finally:
         db.close()
-    (posed / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
-    (posed / "images.txt").write_text("\n".join(image_lines) + "\n")
-    (posed / "points3D.txt").write_text("")
+    colmap_model.write_model(posed, cameras, images, binary=False)
     out = work / "triangulated"
     out.mkdir()
     rec = pycolmap.triangulate_points(
@@ -423,14 +426,5 @@ def _scene(imported: ImportedScene, data_dir: Path, work: Path, digest: Callable
     images = [dataclasses.replace(im, sha256=digest(image_dir / im.name)) for im in imported.images]
     return Scene(
         imported.cameras, images, imported.points_xyz, imported.points_rgb, imported.points_error,
-        image_dir=rel.as_posix(), center=center, scale=scale,
+        image_dir=rel.as_posix(), center=center, scale=scale, mean_reprojection_error=imported.mean_reprojection_error,
     )
-
-
-def _num(*values: float) -> str:
-    return " ".join(f"{float(v):.17g}" for v in values)
-
-
-def _nanmean(values: np.ndarray) -> float:
-    finite = values[np.isfinite(values)]
-    return float(finite.mean()) if len(finite) else float("nan")
