@@ -1,0 +1,311 @@
+"""The 3D answer: per-Gaussian relevancy of a text, the level, the selection, instances, and the 3D metrics.
+
+Pure functions on arrays (no files, no CLI); `stages/` and `bench/` build on them.
+
+Relevancy. Each Gaussian carries one 3-d latent per level s, m, l (the autoencoder's code of an HCAM feature,
+a unit vector). Its relevancy is LERF/LangSplat's: decode the latent to a D-dim feature, then
+min over the canonical negatives of softmax(10 [cos(f, q), cos(f, neg)]) (models/relevancy.py). Latents are
+normalised before decoding, as the autoencoder's encoder outputs them.
+
+Fast path (issue 19 point 4). The relevancy depends on the latent alone, and the latents live on the unit
+sphere, so it is tabulated once per query on a latitude-longitude grid of the sphere (129 x 257 nodes by
+default: 33k decodes for every level and every Gaussian, instead of 3N) and read back by bilinear
+interpolation. The table measures its own interpolation error at every cell centre (`RelevancyTable.error`);
+Gaussians whose looked-up relevancy lies within `margin = 2 error + 1e-3` of the threshold are decoded exactly,
+so the selection is the exact one wherever the interpolation error is no larger than twice that measured at
+the centres (tests/test_query3d.py compares both on random and clustered latents).
+
+Level (LangSplat's rule in 3D). LangSplat answers a prompt with the level whose smoothed relevancy map has the
+highest maximum; the smoothing keeps one stray pixel from deciding. In 3D the map is the set of Gaussians and
+the smoothing becomes a robust maximum: the mean of the `TOP_K` highest relevancies of each level (computed
+exactly). The chosen level's relevancy answers.
+
+Threshold. LangSplat thresholds the min-max normalised 2D map at 0.4, which always selects something. In 3D
+the raw relevancy is thresholded instead, at `DEFAULT_THRESHOLD` = 0.5: above it a Gaussian is closer to the
+text than to every canonical negative, so a text that is absent selects nothing (`choose_threshold` sweeps it
+against labelled points, which is how the default is checked on the synthetic scenes).
+
+Instances. The selected Gaussians' instance features are clustered by DBSCAN (scikit-learn); instance 0 is the
+largest cluster, noise (-1) belongs to none; `best_instance` is the one of highest mean relevancy.
+
+Metrics (DESIGN.md, ScanNet protocol): precision = share of predicted points within tau of a ground-truth
+point of the category, recall = share of the category's ground-truth points within tau of a predicted point,
+F = 2PR / (P + R); floater share = share of predicted points farther than tau from the category's ground-truth
+surface (issue 18's definition, so it equals 1 - precision when the prediction is not empty).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from langsurf.errors import LangsurfError
+from langsurf.models import relevancy as rel
+from langsurf.models.autoencoder import LangAutoencoder
+
+LEVELS = ("s", "m", "l")
+LATENT_DIM = 3
+DEFAULT_THRESHOLD = 0.5
+TOP_K = 64  # Gaussians averaged for a level's robust maximum
+TABLE_SIZE = (128, 256)  # latitude x longitude cells of the relevancy table
+TAU = 0.05  # F-score distance, in the scene's normalised units (DESIGN.md)
+
+
+def split_levels(lang: np.ndarray) -> dict[str, np.ndarray]:
+    """A Gaussian PLY's `lang` feature [N, 9] (s, m, l, 3 each, in that order) -> level -> [N, 3]."""
+    if lang.ndim != 2 or lang.shape[1] != LATENT_DIM * len(LEVELS):
+        raise LangsurfError(f"language features of shape {lang.shape}: expected [N, {LATENT_DIM * len(LEVELS)}] (3-d latents for s, m, l)")
+    return {level: lang[:, LATENT_DIM * i : LATENT_DIM * (i + 1)] for i, level in enumerate(LEVELS)}
+
+
+def _unit(latents: np.ndarray) -> np.ndarray:
+    return latents / np.maximum(np.linalg.norm(latents, axis=-1, keepdims=True), 1e-12)
+
+
+@torch.no_grad()
+def exact_relevancy(
+    model: LangAutoencoder,
+    latents: np.ndarray,  # [N, 3]
+    query: np.ndarray,  # [D]
+    negatives: np.ndarray,  # [K, D]
+    batch: int = 65536,
+) -> np.ndarray:
+    """[N] relevancy of each latent, decoding every one (the slow, obvious twin of `RelevancyTable`)."""
+    model.eval()
+    z = _unit(np.asarray(latents, dtype=np.float32))
+    out = np.empty(len(z), dtype=np.float32)
+    for i in range(0, len(z), batch):
+        feats = model.decode(torch.from_numpy(np.ascontiguousarray(z[i : i + batch]))).numpy()
+        out[i : i + batch] = rel.relevancy(feats, query, negatives)
+    return out
+
+
+def _sphere(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit vectors [..., 3] at polar angle theta (from +z) and azimuth phi."""
+    s = np.sin(theta)
+    return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+@dataclass
+class RelevancyTable:
+    """Relevancy tabulated on the unit sphere: node (i, j) at theta = i pi / T, phi = -pi + j 2 pi / P."""
+
+    values: np.ndarray  # [T + 1, P + 1] float32; column P repeats column 0 (phi wraps)
+    error: float  # largest |interpolated - exact| over the cell centres
+
+    def lookup(self, latents: np.ndarray) -> np.ndarray:  # [N, 3] -> [N] float32
+        """Bilinear interpolation of the table at the latents' directions."""
+        t_cells, p_cells = self.values.shape[0] - 1, self.values.shape[1] - 1
+        z = np.asarray(latents, dtype=np.float32)
+        r = np.maximum(np.sqrt((z * z).sum(axis=1)), 1e-12)
+        u = np.arccos(np.clip(z[:, 2] / r, -1.0, 1.0)) * (t_cells / np.pi)
+        v = (np.arctan2(z[:, 1], z[:, 0]) + np.pi) * (p_cells / (2 * np.pi))
+        return _bilinear(self.values, u, v)
+
+
+def _bilinear(values: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """values [T+1, P+1] at fractional node coordinates u in [0, T], v in [0, P]."""
+    i = np.clip(u.astype(np.int64), 0, values.shape[0] - 2)
+    j = np.clip(v.astype(np.int64), 0, values.shape[1] - 2)
+    fu, fv = (u - i).astype(np.float32), (v - j).astype(np.float32)
+    top = values[i, j] + fv * (values[i, j + 1] - values[i, j])
+    bottom = values[i + 1, j] + fv * (values[i + 1, j + 1] - values[i + 1, j])
+    return top + fu * (bottom - top)
+
+
+def tabulate(
+    model: LangAutoencoder,
+    query: np.ndarray,  # [D]
+    negatives: np.ndarray,  # [K, D]
+    size: tuple[int, int] = TABLE_SIZE,
+) -> RelevancyTable:
+    """Decode the grid's nodes once and measure the interpolation error at every cell centre."""
+    t_cells, p_cells = size
+    theta = np.linspace(0.0, np.pi, t_cells + 1)
+    phi = np.linspace(-np.pi, np.pi, p_cells + 1)
+    nodes = _sphere(*np.meshgrid(theta, phi, indexing="ij")).reshape(-1, 3)
+    values = exact_relevancy(model, nodes, query, negatives).reshape(t_cells + 1, p_cells + 1)
+    values[:, -1] = values[:, 0]
+    ct, cp = np.meshgrid(np.arange(t_cells) + 0.5, np.arange(p_cells) + 0.5, indexing="ij")
+    centres = _sphere(ct * np.pi / t_cells, -np.pi + cp * 2 * np.pi / p_cells).reshape(-1, 3)
+    exact = exact_relevancy(model, centres, query, negatives)
+    error = float(np.abs(_bilinear(values, ct.ravel(), cp.ravel()) - exact).max())
+    return RelevancyTable(values.astype(np.float32), error)
+
+
+@dataclass
+class Selection:
+    """A query's answer over N Gaussians."""
+
+    level: str
+    threshold: float
+    relevancy: np.ndarray  # [N] float32, of the chosen level
+    mask: np.ndarray  # [N] bool, relevancy > threshold
+    scores: dict[str, float] = field(default_factory=dict)  # level -> robust maximum (mean of the top TOP_K)
+    exact_decodes: int = 0  # Gaussian latents decoded exactly (all of them with exact=True)
+    table_error: float = 0.0  # the table's measured interpolation error (0 with exact=True)
+
+    @property
+    def count(self) -> int:
+        return int(self.mask.sum())
+
+
+def relevancies(
+    latents: Mapping[str, np.ndarray],  # level -> [N, 3]
+    model: LangAutoencoder,
+    query: np.ndarray,  # [D]
+    negatives: np.ndarray,  # [K, D]
+    threshold: float = DEFAULT_THRESHOLD,
+    exact: bool = False,
+    table_size: tuple[int, int] = TABLE_SIZE,
+) -> tuple[dict[str, np.ndarray], int, float]:
+    """level -> [N] relevancy, the number of exact decodes, the table error.
+
+    With exact=False the values come from the table, except those within the margin of `threshold` and each
+    level's TOP_K highest, which are decoded exactly (so the selection and the level are the exact ones)."""
+    if exact:
+        out = {lv: exact_relevancy(model, z, query, negatives) for lv, z in latents.items()}
+        return out, sum(len(z) for z in latents.values()), 0.0
+    table = tabulate(model, query, negatives, table_size)
+    margin = 2.0 * table.error + 1e-3
+    out, decoded = {}, 0
+    for lv, z in latents.items():
+        r = table.lookup(z)
+        near = np.abs(r - threshold) <= margin
+        if len(r) > TOP_K:
+            near[np.argpartition(r, -TOP_K)[-TOP_K:]] = True
+        else:
+            near[:] = True
+        idx = np.flatnonzero(near)
+        r[idx] = exact_relevancy(model, z[idx], query, negatives)
+        out[lv], decoded = r, decoded + len(idx)
+    return out, decoded, table.error
+
+
+def level_score(relevancy: np.ndarray) -> float:
+    """A level's robust maximum: the mean of its TOP_K highest relevancies."""
+    if len(relevancy) == 0:
+        return 0.0
+    k = min(TOP_K, len(relevancy))
+    return float(np.partition(relevancy, -k)[-k:].mean())
+
+
+def select(
+    latents: Mapping[str, np.ndarray],  # level -> [N, 3]
+    model: LangAutoencoder,
+    query: np.ndarray,  # [D]
+    negatives: np.ndarray,  # [K, D]
+    threshold: float = DEFAULT_THRESHOLD,
+    level: str = "auto",
+    exact: bool = False,
+    table_size: tuple[int, int] = TABLE_SIZE,
+) -> Selection:
+    """The Gaussians answering a query: the level (`auto`: highest robust maximum) and relevancy > threshold."""
+    if level != "auto" and level not in latents:
+        raise LangsurfError(f"--level {level!r}: the Gaussians have levels {', '.join(latents)} (or use auto)")
+    chosen = dict(latents) if level == "auto" else {level: latents[level]}
+    values, decoded, error = relevancies(chosen, model, query, negatives, threshold, exact, table_size)
+    scores = {lv: level_score(r) for lv, r in values.items()}
+    best = max(scores, key=scores.__getitem__)
+    r = values[best]
+    return Selection(best, threshold, r, r > threshold, scores, decoded, error)
+
+
+def cluster_instances(
+    ins: np.ndarray,  # [M, C] instance features of the selected Gaussians
+    eps: float | None = None,
+    min_samples: int = 10,
+) -> np.ndarray:
+    """[M] int instance label per Gaussian (-1: noise), 0 = the largest instance, 1 the next, ...
+
+    DBSCAN over the instance features; eps None picks it from the data: 4 x the median distance of a
+    Gaussian to its `min_samples`-th neighbour in feature space (DBSCAN's k-distance rule)."""
+    from sklearn.cluster import DBSCAN  # heavy import, only for --instance
+
+    if len(ins) == 0:
+        return np.zeros(0, dtype=np.int64)
+    k = min(min_samples, len(ins) - 1)
+    if eps is None:
+        if k < 1:
+            return np.zeros(len(ins), dtype=np.int64)
+        dist, _ = cKDTree(ins).query(ins, k=k + 1)
+        eps = max(4.0 * float(np.median(dist[:, -1])), 1e-6)
+    raw = DBSCAN(eps=eps, min_samples=max(1, min(min_samples, len(ins)))).fit_predict(ins)
+    ids, counts = np.unique(raw[raw >= 0], return_counts=True)
+    order = ids[np.argsort(-counts, kind="stable")]
+    remap = np.full(raw.max() + 2 if len(raw) else 1, -1, dtype=np.int64)
+    remap[order] = np.arange(len(order))
+    return remap[raw]
+
+
+def best_instance(labels: np.ndarray, relevancy: np.ndarray) -> int:
+    """The instance (label >= 0) of highest mean relevancy; -1 if there is none."""
+    ids = np.unique(labels[labels >= 0])
+    if len(ids) == 0:
+        return -1
+    return int(ids[np.argmax([relevancy[labels == i].mean() for i in ids])])
+
+
+def inside_hull(
+    points: np.ndarray,  # [N, 3]
+    hull_points: np.ndarray,  # [M, 3], M >= 4 and not coplanar
+    tolerance: float = 1e-6,
+) -> np.ndarray:
+    """[N] bool: each point inside (or within `tolerance` of) the convex hull of `hull_points`."""
+    try:
+        hull = ConvexHull(np.asarray(hull_points, dtype=np.float64))
+    except (QhullError, ValueError) as e:
+        raise LangsurfError(f"the {len(hull_points)} selected Gaussians span no volume, so they have no convex hull; select more (lower --threshold)") from e
+    normals, offsets = hull.equations[:, :3], hull.equations[:, 3]  # inside: normals . x + offset <= 0
+    inside = np.ones(len(points), dtype=bool)
+    pts = np.asarray(points, dtype=np.float64)
+    for n, b in zip(normals, offsets):  # facet by facet: N booleans of memory, not N x F floats
+        inside &= pts @ n + b <= tolerance
+    return inside
+
+
+@dataclass
+class Scores3D:
+    precision: float
+    recall: float
+    fscore: float
+    floater_share: float
+    predicted: int
+    ground_truth: int
+
+
+def fscore(
+    predicted: np.ndarray,  # [P, 3]
+    ground_truth: np.ndarray,  # [G, 3] points of the query's category
+    tau: float = TAU,
+) -> Scores3D:
+    """Precision, recall, F-score at tau and floater share (module docstring); 0 where undefined."""
+    p, g = len(predicted), len(ground_truth)
+    if p == 0 or g == 0:
+        return Scores3D(0.0, 0.0, 0.0, 0.0, p, g)
+    d_pred, _ = cKDTree(ground_truth).query(predicted, k=1)
+    d_gt, _ = cKDTree(predicted).query(ground_truth, k=1)
+    precision, recall = float(np.mean(d_pred <= tau)), float(np.mean(d_gt <= tau))
+    f = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    return Scores3D(precision, recall, f, 1.0 - precision, p, g)
+
+
+def choose_threshold(
+    relevancy: np.ndarray,  # [N] of the chosen level
+    means: np.ndarray,  # [N, 3]
+    ground_truth: np.ndarray,  # [G, 3]
+    candidates: np.ndarray | None = None,
+    tau: float = TAU,
+) -> tuple[float, float]:
+    """The candidate threshold of highest F-score against labelled points, and that F-score."""
+    candidates = np.round(np.arange(0.3, 0.91, 0.05), 2) if candidates is None else candidates
+    best = (float(candidates[0]), -1.0)
+    for t in candidates:
+        f = fscore(means[relevancy > t], ground_truth, tau).fscore
+        if f > best[1]:
+            best = (float(t), f)
+    return best
