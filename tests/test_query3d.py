@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from langsurf import query3d as q3
 from langsurf.errors import LangsurfError
@@ -14,18 +13,8 @@ from langsurf.models.palette import VOCABULARY, PaletteEncoder
 
 
 @pytest.fixture(scope="module")
-def palette_ae() -> tuple[ae.LangAutoencoder, PaletteEncoder]:
-    """An autoencoder fitted on palette features of every colour word and their mixtures (a few seconds)."""
-    enc = PaletteEncoder()
-    words = np.stack([enc.encode_text(w) for w in VOCABULARY])  # [K, D]
-    rng = np.random.default_rng(0)
-    mix = rng.dirichlet(np.full(len(words), 0.3), size=600) @ words
-    feats = np.concatenate([np.repeat(words, 20, axis=0), mix])
-    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
-    torch.manual_seed(0)
-    model = ae.LangAutoencoder(words.shape[1])
-    ae.train(model, feats.astype(np.float32), ae.TrainConfig(epochs=40, max_steps=800))
-    return model, enc
+def palette_ae(palette_autoencoder) -> tuple[ae.LangAutoencoder, PaletteEncoder]:
+    return palette_autoencoder, PaletteEncoder()
 
 
 def _latents(model: ae.LangAutoencoder, enc: PaletteEncoder, n: int, seed: int) -> np.ndarray:

@@ -11,8 +11,11 @@ Per view, in the output folder, at the size of hcam.h5's maps (the photo downsca
 the answer), `<view>_overlay.png` (the answer tinted with its heatmap over the photo, the rest dimmed);
 `query.csv` and `query.json`: view, split, level, max relevancy and mask area per view.
 
-The 3D answer (a point cloud of the selected Gaussians) needs Gaussians with language features from
-`langsurf train --stage 2`, which this version does not have yet.
+The 3D answer (`run_query_3d`, `query --out pc.ply`): the Gaussians of stage3.ply / stage2.ply that answer the
+text (langsurf/query3d.py: level, threshold, instances) as a point cloud PLY (x y z, red green blue from the SH
+DC colour, relevancy); `--heatmap FILE` writes every Gaussian coloured by its relevancy (turbo, high = red);
+`--instance all` writes one PLY per instance (`pc_0.ply`, `pc_1.ply`, ... beside --out). A text that selects
+nothing writes nothing and says so (count 0).
 """
 
 from __future__ import annotations
@@ -28,13 +31,17 @@ from typing import Any
 import cv2
 import numpy as np
 
+from langsurf import field as field_mod
+from langsurf import query3d as q3
 from langsurf import scene_folder
 from langsurf.errors import LangsurfError, listing
+from langsurf.formats import pointcloud
 from langsurf.formats.common import atomic_path, file_digest, provenance
 from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder
 from langsurf.progress import Progress, no_progress
+from langsurf.splat.sh import C0
 
 EVAL_SPLIT = scene_folder.DEFAULT_EVAL_SPLIT  # test views: those `langsurf train` holds out by default (every 8th)
 PNG_SUFFIXES = ("_heatmap.png", "_mask.png", "_overlay.png")
@@ -47,7 +54,6 @@ class QueryPaths:
     scene: Path
     hcam: Path
     heatmaps: Path  # output folder of the PNGs and query.csv / query.json
-    out_ply: Path | None = None  # the 3D answer; not available before stage 2
 
 
 @dataclass
@@ -85,11 +91,6 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     """Answer `config.text` in the selected views of the scene with heatmaps, masks and overlays."""
     start = time.perf_counter()
     data = paths.scene.parent
-    if paths.out_ply is not None:
-        raise LangsurfError(
-            f"--out {paths.out_ply}: a 3D answer needs Gaussians with language features from `langsurf train --stage 2`, "
-            "which this version does not have yet; use --heatmaps DIR for the 2D answer (heatmaps and masks per view)"
-        )
     if not config.text.strip():
         raise LangsurfError('--text is empty; give what to look for, e.g. --text "red"')
     if config.level not in ("auto", *LEVELS):
@@ -177,3 +178,77 @@ def _check_folder(folder: Path, force: bool) -> bool:
             "choose another folder or pass --force to write into it"
         )
     return not foreign
+
+
+@dataclass
+class Query3DPaths:
+    data: Path  # the scene folder: stage3.ply / stage2.ply and autoencoder.h5 by default
+    out: Path | None  # point cloud PLY of the answer
+    heatmap: Path | None = None  # every Gaussian coloured by relevancy
+    ply: Path | None = None  # Gaussians to query instead of the newest stage PLY
+    autoencoder: Path | None = None
+
+
+@dataclass
+class Query3DConfig:
+    text: str
+    level: str = "auto"
+    threshold: float = q3.DEFAULT_THRESHOLD  # on the raw relevancy (query3d's docstring says why)
+    instance: str | None = None  # None | best | all | index
+    exact: bool = False  # decode every Gaussian instead of the tabulated relevancy
+
+
+@dataclass
+class Query3DResult:
+    text: str
+    ply: Path  # the Gaussians queried
+    level: str
+    threshold: float
+    count: int
+    gaussians: int
+    bbox: list[list[float]] | None  # [[min xyz], [max xyz]] of the answer, None when empty
+    files: list[Path] = field(default_factory=list)
+    instance: int | None = None
+    instance_sizes: list[int] | None = None
+    max_relevancy: float = 0.0
+    seconds: float = 0.0
+
+
+def dc_colour(data: field_mod.ply_format.GaussianData) -> np.ndarray:
+    """[N, 3] RGB in [0, 1] of the SH DC term (the colour seen from every direction at degree 0)."""
+    return np.clip(data.sh_dc * C0 + 0.5, 0.0, 1.0)
+
+
+def run_query_3d(paths: Query3DPaths, config: Query3DConfig) -> Query3DResult:
+    """The Gaussians answering `config.text`, written as point cloud PLY(s) and optionally a heatmap PLY."""
+    start = time.perf_counter()
+    if paths.out is None and paths.heatmap is None:
+        raise LangsurfError("give --out PLY (the answer) and/or --heatmap PLY (the scene coloured by relevancy)")
+    if config.instance == "all" and paths.out is None:
+        raise LangsurfError("--instance all writes one PLY per instance beside --out; give --out")
+    fld = field_mod.read_field(paths.data, paths.ply, paths.autoencoder)
+    ans = field_mod.answer(fld, config.text, config.threshold, config.level, config.instance, config.exact)
+    g, sel = fld.gaussians, ans.selection
+    count = int(ans.mask.sum())
+    result = Query3DResult(
+        config.text, fld.ply, sel.level, config.threshold, count, len(g), None,
+        instance=ans.instance, instance_sizes=ans.sizes, max_relevancy=float(sel.relevancy.max(initial=0.0)),
+    )
+    if count:
+        colour = dc_colour(g)
+        pts = g.means[ans.mask]
+        result.bbox = [pts.min(axis=0).round(5).tolist(), pts.max(axis=0).round(5).tolist()]
+        if paths.out is not None and config.instance == "all":
+            for i in range(len(ans.sizes or [])):
+                keep = ans.instances == i
+                out = paths.out.with_name(f"{paths.out.stem}_{i}{paths.out.suffix}")
+                pointcloud.write(out, g.means[keep], colour[keep], sel.relevancy[keep])
+                result.files.append(out)
+        elif paths.out is not None:
+            pointcloud.write(paths.out, pts, colour[ans.mask], sel.relevancy[ans.mask])
+            result.files.append(paths.out)
+        if paths.heatmap is not None:
+            pointcloud.write(paths.heatmap, g.means, scene_folder.turbo(sel.relevancy[None])[0], sel.relevancy)
+            result.files.append(paths.heatmap)
+    result.seconds = time.perf_counter() - start
+    return result

@@ -1,0 +1,123 @@
+"""`langsurf remove`, `extract`, `insert`: cut a queried object out of the Gaussians, keep only it, or place one.
+
+remove (the paper's removal): the Gaussians answering the text (field.answer, `--instance` as in query) ->
+their convex hull -> every Gaussian inside the hull is deleted; the rest is written as a standard 3DGS PLY with
+its language and instance properties, so it can be queried again. extract writes the Gaussians inside the
+hull instead. insert places the Gaussians of one PLY (an extracted object) into another scene: the object is
+scaled by s and rotated by R about its centre c (the mean of its Gaussians), then moved to c + t, with its
+covariances and SH colours rotated (splat/transform.py). Features present in both PLYs with the same width are
+kept; others are dropped (and listed in the result).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from langsurf import field as field_mod
+from langsurf import query3d as q3
+from langsurf.errors import LangsurfError
+from langsurf.formats import gaussians as ply_format
+from langsurf.splat.transform import transform
+
+
+@dataclass
+class EditPaths:
+    data: Path
+    out: Path
+    ply: Path | None = None
+    autoencoder: Path | None = None
+
+
+@dataclass
+class EditConfig:
+    text: str
+    keep_inside: bool = False  # False: remove (write the outside), True: extract (write the inside)
+    level: str = "auto"
+    threshold: float = q3.DEFAULT_THRESHOLD
+    instance: str | None = None  # None | best | index
+
+
+@dataclass
+class EditResult:
+    ply: Path
+    out: Path | None  # None when the text selected nothing
+    selected: int
+    inside: int  # Gaussians inside the hull
+    written: int
+    gaussians: int
+    level: str
+    instance: int | None = None
+    instance_sizes: list[int] | None = None
+    seconds: float = 0.0
+
+
+def run_edit(paths: EditPaths, config: EditConfig) -> EditResult:
+    """remove (keep_inside False) or extract (True) the hull of the text's Gaussians."""
+    start = time.perf_counter()
+    if config.instance == "all":
+        raise LangsurfError("--instance all: remove/extract take one instance; give best or an index (query --instance all lists them)")
+    fld = field_mod.read_field(paths.data, paths.ply, paths.autoencoder)
+    ans = field_mod.answer(fld, config.text, config.threshold, config.level, config.instance)
+    g = fld.gaussians
+    result = EditResult(fld.ply, None, int(ans.mask.sum()), 0, 0, len(g), ans.selection.level, ans.instance, ans.sizes)
+    if result.selected:
+        inside = q3.inside_hull(g.means, g.means[ans.mask])
+        keep = inside if config.keep_inside else ~inside
+        out = field_mod.subset(g, keep)
+        out.provenance = {**g.provenance, "edit": {"text": config.text, "extract" if config.keep_inside else "remove": int(inside.sum()), "from": str(fld.ply)}}
+        ply_format.write(paths.out, out)
+        result.out, result.inside, result.written = paths.out, int(inside.sum()), int(keep.sum())
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+@dataclass
+class InsertConfig:
+    translate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)  # degrees about x, then y, then z (extrinsic)
+    scale: float = 1.0
+
+
+@dataclass
+class InsertResult:
+    out: Path
+    scene: int
+    inserted: int
+    centre: list[float]  # where the object's centre now is
+    dropped_features: list[str] = field(default_factory=list)
+
+
+def run_insert(scene_ply: Path, object_ply: Path, out: Path, config: InsertConfig) -> InsertResult:
+    """Write `scene_ply` with the Gaussians of `object_ply` added, placed as `config` says."""
+    if not config.scale > 0:
+        raise LangsurfError(f"--scale {config.scale}: must be positive")
+    scene, obj = ply_format.read(scene_ply), ply_format.read(object_ply)
+    if len(obj) == 0:
+        raise LangsurfError(f"--object {object_ply}: holds no Gaussians")
+    r = Rotation.from_euler("xyz", config.rotate, degrees=True).as_matrix()
+    centre = obj.means.astype(np.float64).mean(axis=0)
+    t = centre + np.asarray(config.translate) - config.scale * r @ centre  # x' = c + t + s R (x - c)
+    k = max(scene.sh_rest.shape[1], obj.sh_rest.shape[1])
+    sh = np.concatenate([obj.sh_dc[:, None], _pad(obj.sh_rest, k)], axis=1)
+    means, quats, log_scales, sh = transform(obj.means, obj.quats, obj.log_scales, sh, r, t, config.scale)
+    shared = [f for f in scene.features if f in obj.features and scene.features[f].shape[1] == obj.features[f].shape[1]]
+    dropped = sorted(set(scene.features) ^ set(obj.features) | (set(scene.features) & set(obj.features)) - set(shared))
+    merged = ply_format.GaussianData(
+        means=np.concatenate([scene.means, means]), sh_dc=np.concatenate([scene.sh_dc, sh[:, 0]]),
+        sh_rest=np.concatenate([_pad(scene.sh_rest, k), sh[:, 1:]]), opacity_logits=np.concatenate([scene.opacity_logits, obj.opacity_logits]),
+        log_scales=np.concatenate([scene.log_scales, log_scales]), quats=np.concatenate([scene.quats, quats]),
+        features={f: np.concatenate([scene.features[f], obj.features[f]]) for f in shared},
+        provenance={**scene.provenance, "insert": {"object": str(object_ply), "translate": list(config.translate), "rotate": list(config.rotate), "scale": config.scale}},
+    )
+    ply_format.write(out, merged)
+    return InsertResult(out, len(scene), len(obj), (centre + np.asarray(config.translate)).round(6).tolist(), dropped)
+
+
+def _pad(sh_rest: np.ndarray, k: int) -> np.ndarray:
+    """[N, K', 3] higher SH coefficients padded with zeros to [N, k, 3] (a lower degree is the same colour)."""
+    return np.concatenate([sh_rest, np.zeros((len(sh_rest), k - sh_rest.shape[1], 3), sh_rest.dtype)], axis=1)

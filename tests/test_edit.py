@@ -1,0 +1,132 @@
+"""query --out, remove, extract, insert on the hand-made field (tests/fields.py); SH and covariance rotation."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from langsurf.errors import LangsurfError
+from langsurf.formats import gaussians as ply_format
+from langsurf.formats import pointcloud
+from langsurf.splat.gaussians import quat_to_rotmat
+from langsurf.splat.sh import eval_sh
+from langsurf.splat.transform import transform
+from langsurf.stages.edit import EditConfig, EditPaths, InsertConfig, run_edit, run_insert
+from langsurf.stages.query import Query3DConfig, Query3DPaths, run_query_3d
+from tests.fields import OBJECTS, object_labels
+
+RED_A, RED_B, BLUE, FLOOR = range(4)
+
+
+def langsurf(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "langsurf.cli.main", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_query_out_writes_the_red_gaussians_as_a_point_cloud(field_folder: Path, tmp_path: Path) -> None:
+    out, heat = tmp_path / "pc.ply", tmp_path / "heat.ply"
+    r = run_query_3d(Query3DPaths(field_folder, out, heat), Query3DConfig("red"))
+    labels = object_labels()
+    assert r.count == int(np.isin(labels, [RED_A, RED_B]).sum()) == 250
+    pts, rgb, relevancy = pointcloud.read(out)
+    assert len(pts) == 250 and (relevancy > 0.5).all()
+    assert np.abs(rgb.astype(int) - [219, 31, 31]).max() <= 1  # SH DC colour of (0.86, 0.12, 0.12)
+    assert r.bbox[0][0] == pytest.approx(-1.2, abs=0.01) and r.bbox[1][0] == pytest.approx(1.2, abs=0.01)
+    assert len(pointcloud.read(heat)[0]) == len(labels)
+
+
+def test_query_instance_all_writes_one_ply_per_red_box(field_folder: Path, tmp_path: Path) -> None:
+    r = run_query_3d(Query3DPaths(field_folder, tmp_path / "pc.ply"), Query3DConfig("red", instance="all"))
+    assert r.instance_sizes == [150, 100]
+    assert [p.name for p in r.files] == ["pc_0.ply", "pc_1.ply"]
+    assert pointcloud.read(tmp_path / "pc_1.ply")[0][:, 0].min() > 0.7  # instance 1 is box B at x = +1
+
+
+def test_query_cli_json_and_an_empty_answer(field_folder: Path, tmp_path: Path) -> None:
+    r = langsurf("query", str(field_folder), "--text", "green", "--out", str(tmp_path / "none.ply"), "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.splitlines()[-1])["count"] == 0 and "nothing written" in r.stderr
+    assert not (tmp_path / "none.ply").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--text", "xyzzy", "--out", "x.ply"], "xyzzy"),
+    (["--text", "red", "--out", "x.ply", "--instance", "7"], "--instance 7"),
+])  # fmt: skip
+def test_query_cli_bad_input_is_one_line_and_exit_2(field_folder: Path, tmp_path: Path, args: list[str], message: str) -> None:
+    r = langsurf("query", str(field_folder), *[str(tmp_path / a) if a.endswith(".ply") else a for a in args])
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_query_out_before_stage_2(tmp_path: Path) -> None:
+    with pytest.raises(LangsurfError, match="--stage 2"):
+        run_query_3d(Query3DPaths(tmp_path, tmp_path / "pc.ply"), Query3DConfig("red"))
+
+
+def test_remove_blue_deletes_it_and_keeps_the_rest(field_folder: Path, tmp_path: Path) -> None:
+    before = ply_format.read(field_folder / "stage3.ply")
+    r = run_edit(EditPaths(field_folder, tmp_path / "rest.ply"), EditConfig("blue"))
+    after = ply_format.read(tmp_path / "rest.ply")
+    assert r.selected == 120 and r.written == len(after) and set(after.features) == {"lang", "ins"}
+    labels = object_labels()
+    kept = {tuple(m) for m in after.means}
+    survived = np.array([tuple(m) in kept for m in before.means])
+    assert not survived[labels == BLUE].any()
+    assert survived[labels == RED_A].all() and survived[labels == RED_B].all()
+    assert survived[labels == FLOOR].mean() > 0.97  # the floor under the box is inside its hull only where it touches
+
+
+def test_remove_one_of_two_red_boxes_by_instance(field_folder: Path, tmp_path: Path) -> None:
+    r = run_edit(EditPaths(field_folder, tmp_path / "rest.ply"), EditConfig("red", instance="1"))
+    after = ply_format.read(tmp_path / "rest.ply")
+    assert r.instance == 1 and r.inside >= 100
+    kept = {tuple(m) for m in after.means}
+    survived = np.array([tuple(m) in kept for m in ply_format.read(field_folder / "stage3.ply").means])
+    labels = object_labels()
+    assert not survived[labels == RED_B].any() and survived[labels == RED_A].all() and survived[labels == BLUE].all()
+
+
+def test_extract_then_insert_places_the_object(field_folder: Path, tmp_path: Path) -> None:
+    run_edit(EditPaths(field_folder, tmp_path / "blue.ply"), EditConfig("blue", keep_inside=True))
+    obj = ply_format.read(tmp_path / "blue.ply")
+    assert len(obj) >= 120 and np.abs(obj.means[:, 1] - 1.0).max() <= 0.21
+    r = run_insert(field_folder / "stage3.ply", tmp_path / "blue.ply", tmp_path / "two_blue.ply", InsertConfig((0.0, -2.0, 0.0), (0.0, 0.0, 90.0), 1.0))
+    merged = ply_format.read(tmp_path / "two_blue.ply")
+    assert len(merged) == r.scene + r.inserted and r.dropped_features == []
+    moved = merged.means[r.scene :]
+    assert moved.mean(axis=0) == pytest.approx(obj.means.mean(axis=0) + [0, -2, 0], abs=1e-4)
+    assert r.centre == pytest.approx((obj.means.mean(axis=0) + [0, -2, 0]).tolist(), abs=1e-4)
+
+
+def test_transform_rotates_positions_covariances_and_sh_colours() -> None:
+    rng = np.random.default_rng(0)
+    n = 20
+    means = rng.normal(size=(n, 3)).astype(np.float32)
+    quats = rng.normal(size=(n, 4)).astype(np.float32)
+    log_scales = rng.normal(-2, 0.5, size=(n, 3)).astype(np.float32)
+    sh = rng.normal(size=(n, 16, 3)).astype(np.float32)
+    r = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
+    t, s = np.array([0.5, -1.0, 2.0]), 1.7
+    m2, q2, ls2, sh2 = transform(means, quats, log_scales, sh, r, t, s)
+    assert m2 == pytest.approx(s * means @ r.T + t, abs=1e-5)
+
+    def cov(q: np.ndarray, ls: np.ndarray) -> np.ndarray:
+        rot = quat_to_rotmat(torch.as_tensor(q / np.linalg.norm(q, axis=1, keepdims=True), dtype=torch.float64)).numpy()
+        return rot @ np.einsum("ni,nij->nij", np.exp(2 * ls.astype(np.float64)), np.tile(np.eye(3), (n, 1, 1))) @ rot.transpose(0, 2, 1)
+
+    assert cov(q2, ls2) == pytest.approx(s * s * r @ cov(quats, log_scales) @ r.T, abs=1e-5)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    seen_after = eval_sh(3, torch.as_tensor(sh2, dtype=torch.float64), torch.as_tensor(d))
+    seen_before = eval_sh(3, torch.as_tensor(sh, dtype=torch.float64), torch.as_tensor(d @ r))  # from R^T d
+    assert seen_after.numpy() == pytest.approx(seen_before.numpy(), abs=1e-4)
+
+
+def test_objects_table_matches_the_labels() -> None:
+    assert len(object_labels()) == sum(spec[2] for spec in OBJECTS.values())
