@@ -17,9 +17,11 @@ from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import gaussians as ply_format
+from langsurf.formats.common import atomic_path, file_digest
 from langsurf.models import relevancy as rel
 from langsurf.models.base import DenseEncoder
 from langsurf.models.registry import make_encoder
+from langsurf.runtime import cache_root
 
 
 @dataclass
@@ -28,10 +30,24 @@ class Field:
     gaussians: ply_format.GaussianData
     autoencoder: ae_format.Autoencoder
     encoder: DenseEncoder
+    autoencoder_path: Path
 
     @property
     def latents(self) -> dict[str, np.ndarray]:  # level -> [N, 3]
         return q3.split_levels(self.gaussians.features["lang"])
+
+    def grid(self) -> q3.DecodedGrid:
+        """The autoencoder's decoded relevancy grid, from $LANGSURF_CACHE/query3d/ (keyed by the file's sha256)."""
+        t, p = q3.TABLE_SIZE
+        path = cache_root() / "query3d" / f"{file_digest(self.autoencoder_path)}_{t}x{p}.npz"
+        if path.is_file():
+            with np.load(path) as f:
+                return q3.DecodedGrid(f["nodes"], f["centres"])
+        grid = q3.decode_grid(self.autoencoder.model)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, nodes=grid.nodes, centres=grid.centres)
+        return grid
 
 
 def field_ply(data: Path, ply: Path | None, stages: tuple[int, ...] = (3, 2)) -> Path:
@@ -60,7 +76,7 @@ def read_field(data: Path, ply: Path | None = None, autoencoder: Path | None = N
         raise LangsurfError(f"{ae_path} was fitted on the encoder {ae.encoder!r}, which cannot be loaded here: {e}") from e
     if encoder.dim != ae.model.dim:
         raise LangsurfError(f"{ae_path}: decodes to {ae.model.dim} dimensions but the encoder {ae.encoder!r} gives {encoder.dim}; rerun `langsurf fit-autoencoder --force`")
-    return Field(path, gaussians, ae, encoder)
+    return Field(path, gaussians, ae, encoder, ae_path)
 
 
 @dataclass
@@ -88,7 +104,7 @@ def answer(
         raise LangsurfError(f"--threshold {threshold}: must be between 0 and 1 (of the relevancy)")
     query = field.encoder.encode_text(text)  # raises for text the encoder cannot embed
     negatives = rel.negative_embeddings(field.encoder)
-    sel = q3.select(field.latents, field.autoencoder.model, query, negatives, threshold, level, exact)
+    sel = q3.select(field.latents, field.autoencoder.model, query, negatives, threshold, level, exact, None if exact else field.grid())
     if instance is None or sel.count == 0:
         return Answer(sel, sel.mask.copy())
     if "ins" not in field.gaussians.features:

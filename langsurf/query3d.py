@@ -8,9 +8,10 @@ min over the canonical negatives of softmax(10 [cos(f, q), cos(f, neg)]) (models
 normalised before decoding, as the autoencoder's encoder outputs them.
 
 Fast path (issue 19 point 4). The relevancy depends on the latent alone, and the latents live on the unit
-sphere, so it is tabulated once per query on a latitude-longitude grid of the sphere (129 x 257 nodes by
-default: 33k decodes for every level and every Gaussian, instead of 3N) and read back by bilinear
-interpolation. The table measures its own interpolation error at every cell centre (`RelevancyTable.error`);
+sphere, so it is tabulated once per query on a latitude-longitude grid of the sphere (65 x 129 nodes by
+default) and read back by bilinear interpolation. The decoded features of the grid do not depend on the query
+(`decode_grid`: 17k decodes, once per autoencoder; field.py caches them), so a query costs dot products on the
+grid plus one lookup per Gaussian and level, instead of 3N decodes. The table measures its own interpolation error at every cell centre (`RelevancyTable.error`);
 Gaussians whose looked-up relevancy lies within `margin = 2 error + 1e-3` of the threshold are decoded exactly,
 so the selection is the exact one wherever the interpolation error is no larger than twice that measured at
 the centres (tests/test_query3d.py compares both on random and clustered latents).
@@ -41,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
 from langsurf.errors import LangsurfError
 from langsurf.models import relevancy as rel
@@ -51,7 +52,7 @@ LEVELS = ("s", "m", "l")
 LATENT_DIM = 3
 DEFAULT_THRESHOLD = 0.5
 TOP_K = 64  # Gaussians averaged for a level's robust maximum
-TABLE_SIZE = (128, 256)  # latitude x longitude cells of the relevancy table
+TABLE_SIZE = (64, 128)  # latitude x longitude cells of the relevancy table (max error 0.02-0.05 on the palette)
 TAU = 0.05  # F-score distance, in the scene's normalised units (DESIGN.md)
 
 
@@ -100,41 +101,62 @@ class RelevancyTable:
     def lookup(self, latents: np.ndarray) -> np.ndarray:  # [N, 3] -> [N] float32
         """Bilinear interpolation of the table at the latents' directions."""
         t_cells, p_cells = self.values.shape[0] - 1, self.values.shape[1] - 1
-        z = np.asarray(latents, dtype=np.float32)
-        r = np.maximum(np.sqrt((z * z).sum(axis=1)), 1e-12)
-        u = np.arccos(np.clip(z[:, 2] / r, -1.0, 1.0)) * (t_cells / np.pi)
-        v = (np.arctan2(z[:, 1], z[:, 0]) + np.pi) * (p_cells / (2 * np.pi))
+        x, y, z = np.ascontiguousarray(np.asarray(latents, dtype=np.float32).T)  # columns, contiguous: 5x faster
+        r = np.maximum(np.sqrt(x * x + y * y + z * z), 1e-12)
+        u = np.arccos(np.clip(z / r, -1.0, 1.0)) * np.float32(t_cells / np.pi)
+        v = (np.arctan2(y, x) + np.float32(np.pi)) * np.float32(p_cells / (2 * np.pi))
         return _bilinear(self.values, u, v)
 
 
 def _bilinear(values: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """values [T+1, P+1] at fractional node coordinates u in [0, T], v in [0, P]."""
+    """values [T+1, P+1] at fractional node coordinates u in [0, T], v in [0, P] (arrays of one shape)."""
     i = np.clip(u.astype(np.int64), 0, values.shape[0] - 2)
     j = np.clip(v.astype(np.int64), 0, values.shape[1] - 2)
     fu, fv = (u - i).astype(np.float32), (v - j).astype(np.float32)
-    top = values[i, j] + fv * (values[i, j + 1] - values[i, j])
-    bottom = values[i + 1, j] + fv * (values[i + 1, j + 1] - values[i + 1, j])
-    return top + fu * (bottom - top)
+    flat, k, row = values.ravel(), i * values.shape[1] + j, values.shape[1]
+    v00, v01, v10, v11 = (np.take(flat, k + d) for d in (0, 1, row, row + 1))
+    top = v00 + fv * (v01 - v00)
+    return top + fu * (v10 + fv * (v11 - v10) - top)
+
+
+@dataclass
+class DecodedGrid:
+    """The autoencoder's decoded features on the table's grid: the part of the table that no query changes."""
+
+    nodes: np.ndarray  # [T + 1, P + 1, D] float32, at theta = i pi / T, phi = -pi + j 2 pi / P
+    centres: np.ndarray  # [T, P, D] float32, at the cell centres (to measure the interpolation error)
+
+
+@torch.no_grad()
+def decode_grid(model: LangAutoencoder, size: tuple[int, int] = TABLE_SIZE, batch: int = 65536) -> DecodedGrid:
+    """Decode the grid's nodes and cell centres once per autoencoder ((T+1)(P+1) + TP decodes)."""
+    model.eval()
+    t_cells, p_cells = size
+    nodes = _sphere(*np.meshgrid(np.linspace(0.0, np.pi, t_cells + 1), np.linspace(-np.pi, np.pi, p_cells + 1), indexing="ij"))
+    ct, cp = np.meshgrid(np.arange(t_cells) + 0.5, np.arange(p_cells) + 0.5, indexing="ij")
+    centres = _sphere(ct * np.pi / t_cells, -np.pi + cp * 2 * np.pi / p_cells)
+
+    def decode(z: np.ndarray) -> np.ndarray:
+        flat = torch.from_numpy(z.reshape(-1, 3).astype(np.float32))
+        out = torch.cat([model.decode(flat[i : i + batch]) for i in range(0, len(flat), batch)])
+        return out.numpy().reshape(*z.shape[:-1], -1)
+
+    return DecodedGrid(decode(nodes), decode(centres))
 
 
 def tabulate(
-    model: LangAutoencoder,
+    grid: DecodedGrid,
     query: np.ndarray,  # [D]
     negatives: np.ndarray,  # [K, D]
-    size: tuple[int, int] = TABLE_SIZE,
 ) -> RelevancyTable:
-    """Decode the grid's nodes once and measure the interpolation error at every cell centre."""
-    t_cells, p_cells = size
-    theta = np.linspace(0.0, np.pi, t_cells + 1)
-    phi = np.linspace(-np.pi, np.pi, p_cells + 1)
-    nodes = _sphere(*np.meshgrid(theta, phi, indexing="ij")).reshape(-1, 3)
-    values = exact_relevancy(model, nodes, query, negatives).reshape(t_cells + 1, p_cells + 1)
+    """The query's relevancy at the grid's nodes, and the interpolation error measured at every cell centre."""
+    values = rel.relevancy(grid.nodes, query, negatives).astype(np.float32)
     values[:, -1] = values[:, 0]
+    t_cells, p_cells = grid.centres.shape[:2]
     ct, cp = np.meshgrid(np.arange(t_cells) + 0.5, np.arange(p_cells) + 0.5, indexing="ij")
-    centres = _sphere(ct * np.pi / t_cells, -np.pi + cp * 2 * np.pi / p_cells).reshape(-1, 3)
-    exact = exact_relevancy(model, centres, query, negatives)
-    error = float(np.abs(_bilinear(values, ct.ravel(), cp.ravel()) - exact).max())
-    return RelevancyTable(values.astype(np.float32), error)
+    exact = rel.relevancy(grid.centres, query, negatives)
+    error = float(np.abs(_bilinear(values, ct, cp) - exact).max())
+    return RelevancyTable(values, error)
 
 
 @dataclass
@@ -161,7 +183,7 @@ def relevancies(
     negatives: np.ndarray,  # [K, D]
     threshold: float = DEFAULT_THRESHOLD,
     exact: bool = False,
-    table_size: tuple[int, int] = TABLE_SIZE,
+    grid: DecodedGrid | None = None,
 ) -> tuple[dict[str, np.ndarray], int, float]:
     """level -> [N] relevancy, the number of exact decodes, the table error.
 
@@ -170,7 +192,7 @@ def relevancies(
     if exact:
         out = {lv: exact_relevancy(model, z, query, negatives) for lv, z in latents.items()}
         return out, sum(len(z) for z in latents.values()), 0.0
-    table = tabulate(model, query, negatives, table_size)
+    table = tabulate(grid or decode_grid(model), query, negatives)
     margin = 2.0 * table.error + 1e-3
     out, decoded = {}, 0
     for lv, z in latents.items():
@@ -202,13 +224,13 @@ def select(
     threshold: float = DEFAULT_THRESHOLD,
     level: str = "auto",
     exact: bool = False,
-    table_size: tuple[int, int] = TABLE_SIZE,
+    grid: DecodedGrid | None = None,
 ) -> Selection:
     """The Gaussians answering a query: the level (`auto`: highest robust maximum) and relevancy > threshold."""
     if level != "auto" and level not in latents:
         raise LangsurfError(f"--level {level!r}: the Gaussians have levels {', '.join(latents)} (or use auto)")
     chosen = dict(latents) if level == "auto" else {level: latents[level]}
-    values, decoded, error = relevancies(chosen, model, query, negatives, threshold, exact, table_size)
+    values, decoded, error = relevancies(chosen, model, query, negatives, threshold, exact, grid)
     scores = {lv: level_score(r) for lv, r in values.items()}
     best = max(scores, key=scores.__getitem__)
     r = values[best]
@@ -260,11 +282,11 @@ def inside_hull(
         hull = ConvexHull(np.asarray(hull_points, dtype=np.float64))
     except (QhullError, ValueError) as e:
         raise LangsurfError(f"the {len(hull_points)} selected Gaussians span no volume, so they have no convex hull; select more (lower --threshold)") from e
-    normals, offsets = hull.equations[:, :3], hull.equations[:, 3]  # inside: normals . x + offset <= 0
-    inside = np.ones(len(points), dtype=bool)
+    corners = hull.points[hull.vertices]
     pts = np.asarray(points, dtype=np.float64)
-    for n, b in zip(normals, offsets):  # facet by facet: N booleans of memory, not N x F floats
-        inside &= pts @ n + b <= tolerance
+    inside = np.all((pts >= corners.min(axis=0) - tolerance) & (pts <= corners.max(axis=0) + tolerance), axis=1)
+    idx = np.flatnonzero(inside)  # only the points in the hull's box are walked through its tetrahedra
+    inside[idx] = Delaunay(corners).find_simplex(pts[idx], tol=tolerance) >= 0
     return inside
 
 

@@ -4,6 +4,15 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
+from pathlib import Path
+
+
+def cache_root() -> Path:
+    """Where langsurf keeps what it can rebuild (compiled kernels, decoded relevancy grids): $LANGSURF_CACHE,
+    default ~/.cache/langsurf."""
+    return Path(os.environ.get("LANGSURF_CACHE", Path.home() / ".cache" / "langsurf"))
+
 
 _M_TRIM_THRESHOLD = -1  # glibc malloc.h
 _M_MMAP_THRESHOLD = -3

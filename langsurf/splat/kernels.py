@@ -11,7 +11,6 @@ to the PyTorch reference (and `losses.ssim` to its PyTorch version).
 from __future__ import annotations
 
 import hashlib
-import os
 import platform
 import warnings
 from pathlib import Path
@@ -20,6 +19,7 @@ from types import ModuleType
 import torch
 
 from langsurf.errors import LangsurfError
+from langsurf.runtime import cache_root
 from langsurf.splat.constants import KERNEL_CONSTANTS
 
 _CSRC = Path(__file__).parent / "csrc"
@@ -36,8 +36,7 @@ _warned: set[str] = set()
 
 
 def _cache_dir() -> Path:
-    root = Path(os.environ.get("LANGSURF_CACHE", Path.home() / ".cache" / "langsurf"))
-    return root / "torch_extensions"
+    return cache_root() / "torch_extensions"
 
 
 def _machine_key() -> str:
