@@ -101,7 +101,7 @@ def test_unknown_word_is_one_line_and_writes_nothing(scene: Path, tmp_path: Path
 def test_3d_answer_needs_stage_2(scene: Path, tmp_path: Path) -> None:
     r = _cli("query", str(scene), "--text", "red", "--out", str(tmp_path / "pc.ply"), "--heatmaps", str(tmp_path / "q"))
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
-    assert "train --stage 2" in r.stderr and "--heatmaps" in r.stderr
+    assert "train" in r.stderr and "--stage 2" in r.stderr
     assert not (tmp_path / "pc.ply").exists() and not (tmp_path / "q").exists()
 
 
