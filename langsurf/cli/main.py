@@ -34,7 +34,7 @@ def _root(
 
 
 # Commands, in pipeline order. Each module defines one function per command.
-from langsurf.cli import colmap, edit, extract_hcam, fit_autoencoder, info, models, query, render, synth, train  # noqa: E402
+from langsurf.cli import colmap, edit, evaluate, extract_hcam, fit_autoencoder, info, models, query, render, synth, train  # noqa: E402
 
 app.command("synth")(synth.synth)
 app.command("colmap")(colmap.colmap)
@@ -46,6 +46,7 @@ app.command("query")(query.query)
 app.command("remove")(edit.remove)
 app.command("extract")(edit.extract)
 app.command("insert")(edit.insert)
+app.command("evaluate")(evaluate.evaluate)
 app.add_typer(models.app, name="models")
 app.command("info")(info.info)
 
