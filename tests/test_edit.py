@@ -130,3 +130,46 @@ def test_transform_rotates_positions_covariances_and_sh_colours() -> None:
 
 def test_objects_table_matches_the_labels() -> None:
     assert len(object_labels()) == sum(spec[2] for spec in OBJECTS.values())
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> torch.Tensor:
+    """[4, 4] world-to-camera (OpenCV axes) of a camera at `eye` looking at `target`, z up."""
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    rot = np.stack([r, d, f])
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rot, -rot @ eye
+    return torch.as_tensor(m, dtype=torch.float32)
+
+
+def test_inserted_object_renders_where_it_was_put(field_folder: Path, tmp_path: Path) -> None:
+    from langsurf.splat.rasterize import RenderCamera, rasterize
+
+    run_edit(EditPaths(field_folder, tmp_path / "blue.ply"), EditConfig("blue", keep_inside=True))
+    r = run_insert(field_folder / "stage3.ply", tmp_path / "blue.ply", tmp_path / "moved.ply", InsertConfig((0.5, -2.5, 0.3), (0.0, 0.0, 45.0), 0.8))
+    g = ply_format.read(tmp_path / "moved.ply")
+    sl = slice(r.scene, None)  # the inserted Gaussians alone, so nothing of the scene occludes them
+    expected = np.asarray(r.centre)
+    k = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    for eye in ([4.0, 0.0, 2.0], [-3.0, -4.0, 1.5], [0.5, 2.0, 3.0]):
+        view = _look_at(np.asarray(eye) + expected, expected)
+        out = rasterize(torch.from_numpy(g.means[sl]), torch.from_numpy(g.quats[sl]), torch.from_numpy(np.exp(g.log_scales[sl])),
+                        torch.sigmoid(torch.from_numpy(g.opacity_logits[sl])), torch.ones(r.inserted, 3), RenderCamera(view, k, 64, 48), backend="torch")
+        alpha = out.alpha.detach().numpy()
+        ys, xs = np.mgrid[0:48, 0:64] + 0.5
+        centroid = np.array([(alpha * xs).sum(), (alpha * ys).sum()]) / alpha.sum()
+        cam = view.numpy()[:3, :3] @ expected + view.numpy()[:3, 3]
+        projected = (k.numpy() @ cam)[:2] / cam[2]
+        assert np.linalg.norm(centroid - projected) < 2.0, (eye, centroid, projected)
+
+
+def test_remove_and_insert_cli(field_folder: Path, tmp_path: Path) -> None:
+    r = langsurf("remove", str(field_folder), "--text", "red", "--instance", "best", "--out", str(tmp_path / "rest.ply"), "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.splitlines()[-1])
+    assert summary["instance_sizes"] == [150, 100] and summary["selected"] in (150, 100)
+    assert summary["written"] == len(ply_format.read(tmp_path / "rest.ply"))
+    bad = langsurf("insert", str(field_folder), "--object", str(tmp_path / "rest.ply"), "--translate", "1,2", "--out", str(tmp_path / "x.ply"))
+    assert bad.returncode == 2 and "--translate '1,2'" in bad.stderr and not (tmp_path / "x.ply").exists()

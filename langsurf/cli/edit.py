@@ -1,9 +1,9 @@
 """`langsurf remove` / `extract` / `insert`: cut a queried object out, keep only it, or place one in a scene."""
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: typer must see _edit_command's --out help, a closure variable.
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -18,48 +18,40 @@ TextOpt = Annotated[str, typer.Option("--text", help='The object, e.g. "red" (th
 EditThresholdOpt = Annotated[float, typer.Option("--threshold", help="On the raw relevancy (as query --out).")]
 
 
-def _edit(data: Path, text: str, out: Path, keep_inside: bool, ply: Path | None, autoencoder: Path | None,
-          instance: str | None, level: Level, threshold: float, as_json: bool) -> None:
-    result = run_edit(EditPaths(data, out, ply, autoencoder), EditConfig(text, keep_inside, level.value, threshold, instance))
-    summary = {
-        "text": text, "gaussians_ply": result.ply, "level": result.level, "selected": result.selected, "inside_hull": result.inside,
-        "written": result.written, "of": result.gaussians, "out": result.out or "none", "seconds": round(result.seconds, 3),
-    }
-    if result.instance_sizes is not None:
-        summary.update(instance=result.instance, instance_sizes=result.instance_sizes)
-    print_summary("extract" if keep_inside else "remove", summary, as_json)
-    if result.out is None:
-        typer.echo(f"note: no Gaussian is more relevant to {text!r} than the threshold {threshold}; nothing written", err=True)
+def _edit_command(keep_inside: bool, out_default: str, out_help: str, doc: str) -> Callable[..., None]:
+    """The remove (keep_inside False) or extract command: the same options, a different --out."""
+
+    def command(
+        data: DataArg = Path("."),
+        text: TextOpt = "",
+        out: Annotated[Path, typer.Option("--out", help=out_help)] = Path(out_default),
+        instance: InstanceOpt = None,
+        ply: PlyOpt = None,
+        autoencoder: AutoencoderOpt = None,
+        level: LevelOpt = Level.auto,
+        threshold: EditThresholdOpt = DEFAULT_THRESHOLD,
+        as_json: JsonOpt = False,
+    ) -> None:
+        config = EditConfig(text, keep_inside, level.value, threshold, instance)
+        result = run_edit(EditPaths(data, out, ply, autoencoder), config)
+        summary = {
+            "text": text, "gaussians_ply": result.ply, "level": result.level, "selected": result.selected, "inside_hull": result.inside,
+            "written": result.written, "of": result.gaussians, "out": result.out or "none", "seconds": round(result.seconds, 3),
+        }
+        if result.instance_sizes is not None:
+            summary.update(instance=result.instance, instance_sizes=result.instance_sizes)
+        print_summary("extract" if keep_inside else "remove", summary, as_json)
+        if result.out is None:
+            typer.echo(f"note: no Gaussian is more relevant to {text!r} than the threshold {threshold}; nothing written", err=True)
+
+    command.__doc__ = doc
+    return command
 
 
-def remove(
-    data: DataArg = Path("."),
-    text: TextOpt = "",
-    out: Annotated[Path, typer.Option("--out", help="The scene without the object: a 3DGS PLY, language and instance properties kept.")] = Path("removed.ply"),
-    instance: InstanceOpt = None,
-    ply: PlyOpt = None,
-    autoencoder: AutoencoderOpt = None,
-    level: LevelOpt = Level.auto,
-    threshold: EditThresholdOpt = DEFAULT_THRESHOLD,
-    as_json: JsonOpt = False,
-) -> None:
-    """Delete every Gaussian inside the convex hull of those answering --text (the paper's removal)."""
-    _edit(data, text, out, False, ply, autoencoder, instance, level, threshold, as_json)
-
-
-def extract(
-    data: DataArg = Path("."),
-    text: TextOpt = "",
-    out: Annotated[Path, typer.Option("--out", help="The object alone: a 3DGS PLY (for `langsurf insert`).")] = Path("object.ply"),
-    instance: InstanceOpt = None,
-    ply: PlyOpt = None,
-    autoencoder: AutoencoderOpt = None,
-    level: LevelOpt = Level.auto,
-    threshold: EditThresholdOpt = DEFAULT_THRESHOLD,
-    as_json: JsonOpt = False,
-) -> None:
-    """Keep only the Gaussians inside the convex hull of those answering --text."""
-    _edit(data, text, out, True, ply, autoencoder, instance, level, threshold, as_json)
+remove = _edit_command(False, "removed.ply", "The scene without the object: a 3DGS PLY, language and instance properties kept.",
+                       "Delete every Gaussian inside the convex hull of those answering --text (the paper's removal).")
+extract = _edit_command(True, "object.ply", "The object alone: a 3DGS PLY (for `langsurf insert`).",
+                        "Keep only the Gaussians inside the convex hull of those answering --text.")
 
 
 def _triple(value: str, option: str) -> tuple[float, float, float]:
