@@ -21,6 +21,7 @@ from langsurf.errors import LangsurfError
 from langsurf.models import relevancy as rel
 from langsurf.stages.colmap import ColmapConfig, run_colmap
 from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
+from langsurf.stages.evaluate import EvaluateConfig, EvaluatePaths, polygon_mask, read_label_file, run_evaluate
 from langsurf.stages.query import QueryConfig, QueryPaths, run_query
 from langsurf.synth import SynthConfig, generate
 
@@ -144,3 +145,18 @@ def test_foreign_folder_needs_force(scene: Path, tmp_path: Path) -> None:
 def test_help_lists_query() -> None:
     result = CliRunner().invoke(app, ["--help"])
     assert result.exit_code == 0 and "query" in result.stdout
+
+
+def test_evaluate_2d_reads_the_lerf_labels_and_scores_the_query_masks(scene: Path, tmp_path: Path) -> None:
+    labels = sorted((scene / "gt" / "labels").glob("*.json"))
+    result = run_evaluate(EvaluatePaths(scene, labels=scene / "gt" / "labels"), EvaluateConfig())
+    name, w, h, cats = read_label_file(labels[0])
+    rows = {r["query"]: r for r in result.rows}
+    assert set(rows) == set(cats) and all(r["views"] == len(labels) for r in rows.values())
+    text = max(cats, key=lambda c: cats[c][0].sum())
+    run_query(QueryPaths(scene / "scene.h5", scene / "hcam.h5", tmp_path / "q"), QueryConfig(text=text, views="all"))
+    mask = cv2.imread(str(tmp_path / "q" / f"{Path(name).stem}_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    assert mask.shape == (h, w) and len(labels) == 1
+    assert rows[text]["miou"] == pytest.approx(rel.iou(mask, cats[text][0])) and rows[text]["miou"] > 0.5
+    assert 0.0 <= result.overall["loc_acc"] <= 1.0 and rows[text]["loc_acc"] == 1.0
+    assert polygon_mask(json.loads(labels[0].read_text())["objects"][0]["segmentation"], w, h).any()
