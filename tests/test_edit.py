@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
 from langsurf.errors import LangsurfError
+from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import pointcloud
+from langsurf.models import autoencoder as ae
+from langsurf.models.palette import PaletteEncoder
 from langsurf.splat.gaussians import quat_to_rotmat
 from langsurf.splat.sh import eval_sh
 from langsurf.splat.transform import transform
@@ -173,3 +178,21 @@ def test_remove_and_insert_cli(field_folder: Path, tmp_path: Path) -> None:
     assert summary["written"] == len(ply_format.read(tmp_path / "rest.ply"))
     bad = langsurf("insert", str(field_folder), "--object", str(tmp_path / "rest.ply"), "--translate", "1,2", "--out", str(tmp_path / "x.ply"))
     assert bad.returncode == 2 and "--translate '1,2'" in bad.stderr and not (tmp_path / "x.ply").exists()
+
+
+def test_remove_renders_before_and_after(tiny_scene: Path, palette_autoencoder, tmp_path: Path) -> None:
+    data = tmp_path / "tiny"
+    shutil.copytree(tiny_scene, data)
+    g = ply_format.read(data / "truth.ply")
+    enc = PaletteEncoder()
+    words = ae.encode(palette_autoencoder, np.stack([enc.encode_text(w) for w in ("red", "blue")]).astype(np.float32))
+    red = g.means[:, 0] > 0.2  # the Gaussians at x > 0.2 are "red", the rest "blue"
+    g.features["lang"] = np.tile(np.where(red[:, None], words[0], words[1]), (1, 3)).astype(np.float32)
+    ply_format.write(data / "stage2.ply", g)
+    ae_format.write(data / ae_format.FILENAME, ae_format.Autoencoder(model=palette_autoencoder, encoder="palette"))
+    r = run_edit(EditPaths(data, tmp_path / "rest.ply", render=tmp_path / "r"), EditConfig("red", views="0,3", backend="torch"))
+    assert r.selected == red.sum() and [p.name for p in r.renders] == ["v00_before_after.png", "v03_before_after.png"]
+    for p in r.renders:
+        png = cv2.imread(str(p))
+        assert png.shape == (48, 128, 3)
+        assert np.abs(png[:, :64].astype(int) - png[:, 64:]).mean() > 1  # the removal shows

@@ -3,11 +3,11 @@
 # No `from __future__ import annotations`: typer must see _edit_command's --out help, a closure variable.
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from langsurf.cli.common import DataArg, JsonOpt, Level, print_summary
+from langsurf.cli.common import BackendOpt, DataArg, JsonOpt, Level, ViewsOpt, print_summary
 from langsurf.cli.query import AutoencoderOpt, InstanceOpt, LevelOpt, PlyOpt
 from langsurf.errors import LangsurfError
 from langsurf.field import field_ply
@@ -30,13 +30,17 @@ def _edit_command(keep_inside: bool, out_default: str, out_help: str, doc: str) 
         autoencoder: AutoencoderOpt = None,
         level: LevelOpt = Level.auto,
         threshold: EditThresholdOpt = DEFAULT_THRESHOLD,
+        render: Annotated[Optional[Path], typer.Option("--render", help="Folder for <view>_before_after.png: each view rendered before (left) and after (right).")] = None,
+        views: ViewsOpt = "test",
+        backend: BackendOpt = "auto",
         as_json: JsonOpt = False,
     ) -> None:
-        config = EditConfig(text, keep_inside, level.value, threshold, instance)
-        result = run_edit(EditPaths(data, out, ply, autoencoder), config)
+        config = EditConfig(text, keep_inside, level.value, threshold, instance, views, backend)
+        result = run_edit(EditPaths(data, out, ply, autoencoder, render), config)
         summary = {
             "text": text, "gaussians_ply": result.ply, "level": result.level, "selected": result.selected, "inside_hull": result.inside,
-            "written": result.written, "of": result.gaussians, "out": result.out or "none", "seconds": round(result.seconds, 3),
+            "written": result.written, "of": result.gaussians, "out": result.out or "none", "renders": len(result.renders),
+            "seconds": round(result.seconds, 3),
         }
         if result.instance_sizes is not None:
             summary.update(instance=result.instance, instance_sizes=result.instance_sizes)

@@ -6,7 +6,8 @@ its language and instance properties, so it can be queried again. extract writes
 hull instead. insert places the Gaussians of one PLY (an extracted object) into another scene: the object is
 scaled by s and rotated by R about its centre c (the mean of its Gaussians), then moved to c + t, with its
 covariances and SH colours rotated (splat/transform.py). Features present in both PLYs with the same width are
-kept; others are dropped (and listed in the result).
+kept; others are dropped (and listed in the result). `--render DIR` writes each selected view rendered before
+(left) and after (right) the edit.
 """
 
 from __future__ import annotations
@@ -16,13 +17,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from scipy.spatial.transform import Rotation
 
 from langsurf import field as field_mod
 from langsurf import query3d as q3
+from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import gaussians as ply_format
 from langsurf.splat.transform import transform
+from langsurf.training.common import background_tensor, data_to_gaussians, render_view
 
 
 @dataclass
@@ -31,6 +35,7 @@ class EditPaths:
     out: Path
     ply: Path | None = None
     autoencoder: Path | None = None
+    render: Path | None = None  # folder for <view>_before_after.png (needs DATA/scene.h5 and its images)
 
 
 @dataclass
@@ -40,6 +45,8 @@ class EditConfig:
     level: str = "auto"
     threshold: float = q3.DEFAULT_THRESHOLD
     instance: str | None = None  # None | best | index
+    views: str = "test"  # of the before/after renders: test | train | all | indices or names
+    backend: str = "auto"  # rasterizer of the renders
 
 
 @dataclass
@@ -53,6 +60,7 @@ class EditResult:
     level: str
     instance: int | None = None
     instance_sizes: list[int] | None = None
+    renders: list[Path] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -72,8 +80,31 @@ def run_edit(paths: EditPaths, config: EditConfig) -> EditResult:
         out.provenance = {**g.provenance, "edit": {"text": config.text, "extract" if config.keep_inside else "remove": int(inside.sum()), "from": str(fld.ply)}}
         ply_format.write(paths.out, out)
         result.out, result.inside, result.written = paths.out, int(inside.sum()), int(keep.sum())
+        if paths.render is not None:
+            result.renders = render_before_after(paths.data, paths.render, g, out, config)
     result.seconds = time.perf_counter() - start
     return result
+
+
+def render_before_after(data: Path, folder: Path, before: ply_format.GaussianData, after: ply_format.GaussianData, config: EditConfig) -> list[Path]:
+    """Render both Gaussian sets at the selected views of DATA/scene.h5, side by side, one PNG per view."""
+    scene_path = data / scene_folder.SCENE
+    scene = scene_folder.read_scene(scene_path)
+    options = before.provenance.get("options", {})
+    views, _ = scene_folder.load_views(scene_path, scene, scene_folder.scene_downscale(scene, options.get("downscale")))
+    selected = scene_folder.select_views(views, [], config.views, options.get("eval_split", scene_folder.DEFAULT_EVAL_SPLIT))
+    if not selected:
+        raise LangsurfError(f"--views {config.views!r}: selects no view of {scene_path} (use --views all)")
+    background = background_tensor(options.get("background", "black"))
+    pair = [data_to_gaussians(before), data_to_gaussians(after)]
+    written = []
+    folder.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        for _, view in selected:
+            images = [render_view(g, view.camera, before.sh_degree, background, config.backend).color.clamp(0, 1).numpy() for g in pair]
+            written.append(folder / f"{scene_folder.flat_name(view.name)}_before_after.png")
+            scene_folder.write_png(written[-1], np.concatenate(images, axis=1))
+    return written
 
 
 @dataclass
