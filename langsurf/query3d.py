@@ -53,6 +53,9 @@ LATENT_DIM = 3
 DEFAULT_THRESHOLD = 0.5
 TOP_K = 64  # Gaussians averaged for a level's robust maximum
 TABLE_SIZE = (64, 128)  # latitude x longitude cells of the relevancy table (max error 0.02-0.05 on the palette)
+# DBSCAN's eps over the median k-distance. Chosen on stage2-losses' synthetic scene s1 (two blue objects, 300
+# stage-3 iterations, instance features 1.18 apart with a spread of 0.55): 4 merged them, 2 gives 1430 / 1267 of 2800.
+EPS_FACTOR = 2.0
 TAU = 0.05  # F-score distance, in the scene's normalised units (DESIGN.md)
 
 
@@ -244,7 +247,7 @@ def cluster_instances(
 ) -> np.ndarray:
     """[M] int instance label per Gaussian (-1: noise), 0 = the largest instance, 1 the next, ...
 
-    DBSCAN over the instance features; eps None picks it from the data: 4 x the median distance of a
+    DBSCAN over the instance features; eps None picks it from the data: EPS_FACTOR x the median distance of a
     Gaussian to its `min_samples`-th neighbour in feature space (DBSCAN's k-distance rule)."""
     from sklearn.cluster import DBSCAN  # heavy import, only for --instance
 
@@ -255,7 +258,7 @@ def cluster_instances(
         if k < 1:
             return np.zeros(len(ins), dtype=np.int64)
         dist, _ = cKDTree(ins).query(ins, k=k + 1)
-        eps = max(4.0 * float(np.median(dist[:, -1])), 1e-6)
+        eps = max(EPS_FACTOR * float(np.median(dist[:, -1])), 1e-6)
     raw = DBSCAN(eps=eps, min_samples=max(1, min(min_samples, len(ins)))).fit_predict(ins)
     ids, counts = np.unique(raw[raw >= 0], return_counts=True)
     order = ids[np.argsort(-counts, kind="stable")]
@@ -287,6 +290,26 @@ def inside_hull(
     inside = np.all((pts >= corners.min(axis=0) - tolerance) & (pts <= corners.max(axis=0) + tolerance), axis=1)
     idx = np.flatnonzero(inside)  # only the points in the hull's box are walked through its tetrahedra
     inside[idx] = Delaunay(corners).find_simplex(pts[idx], tol=tolerance) >= 0
+    return inside
+
+
+def inside_object_hulls(
+    points: np.ndarray,  # [N, 3]
+    selected: np.ndarray,  # [M, 3] positions of the selected Gaussians
+    min_samples: int = 10,
+) -> np.ndarray:
+    """[N] bool: inside the convex hull of any spatial cluster of `selected` (DBSCAN over positions, the
+    eps rule of cluster_instances); stray selected Gaussians (DBSCAN noise) and the gaps between two objects of
+    one kind are left out, which one hull around all of them would swallow."""
+    labels = cluster_instances(np.asarray(selected, dtype=np.float64), min_samples=min_samples)
+    inside = np.zeros(len(points), dtype=bool)
+    for k in range(labels.max(initial=-1) + 1):
+        part = selected[labels == k]
+        if len(part) >= 4:
+            try:
+                inside |= inside_hull(points, part)
+            except LangsurfError:  # a flat cluster has no volume to delete
+                continue
     return inside
 
 

@@ -81,7 +81,8 @@ def test_instances_separate_two_clusters_largest_first() -> None:
     a = rng.normal([0, 0, 0], 0.02, size=(300, 3))
     b = rng.normal([1, 0, 0], 0.02, size=(100, 3))
     labels = q3.cluster_instances(np.concatenate([b, a]))
-    assert set(labels[100:]) == {0} and set(labels[:100]) == {1}
+    assert set(labels[100:]) <= {0, -1} and set(labels[:100]) <= {1, -1}  # -1: a blob's tail, DBSCAN noise
+    assert (labels[100:] == 0).mean() > 0.9 and (labels[:100] == 1).mean() > 0.9
     relevancy = np.r_[np.full(100, 0.9), np.full(300, 0.6)]
     assert q3.best_instance(labels, relevancy) == 1
     assert q3.best_instance(np.full(3, -1), np.ones(3)) == -1

@@ -1,7 +1,9 @@
 """`langsurf remove`, `extract`, `insert`: cut a queried object out of the Gaussians, keep only it, or place one.
 
 remove (the paper's removal): the Gaussians answering the text (field.answer, `--instance` as in query) ->
-their convex hull -> every Gaussian inside the hull is deleted; the rest is written as a standard 3DGS PLY with
+their convex hull -> every Gaussian inside the hull is deleted. One hull per spatial cluster of the answer
+(query3d.inside_object_hulls): on stage2's scene s1 one hull around both blue objects and the stray selected
+Gaussians kept only 61% of the Gaussians near other objects; the rest is written as a standard 3DGS PLY with
 its language and instance properties, so it can be queried again. extract writes the Gaussians inside the
 hull instead. insert places the Gaussians of one PLY (an extracted object) into another scene: the object is
 scaled by s and rotated by R about its centre c (the mean of its Gaussians), then moved to c + t, with its
@@ -74,7 +76,7 @@ def run_edit(paths: EditPaths, config: EditConfig) -> EditResult:
     g = fld.gaussians
     result = EditResult(fld.ply, None, int(ans.mask.sum()), 0, 0, len(g), ans.selection.level, ans.instance, ans.sizes)
     if result.selected:
-        inside = q3.inside_hull(g.means, g.means[ans.mask])
+        inside = q3.inside_object_hulls(g.means, g.means[ans.mask])
         keep = inside if config.keep_inside else ~inside
         out = field_mod.subset(g, keep)
         out.provenance = {**g.provenance, "edit": {"text": config.text, "extract" if config.keep_inside else "remove": int(inside.sum()), "from": str(fld.ply)}}
