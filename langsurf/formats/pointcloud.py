@@ -14,8 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from langsurf.errors import LangsurfError
-from langsurf.formats.common import atomic_path
-from langsurf.formats.gaussians import _read_header, _read_vertices
+from langsurf.formats import ply
 
 FORMAT_VERSION = 1
 
@@ -27,35 +26,26 @@ def write(
     relevancy: np.ndarray,  # [N]
 ) -> None:
     """Write atomically."""
-    n = len(points)
-    table = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("relevancy", "<f4")])
-    for i, axis in enumerate("xyz"):
-        table[axis] = points[:, i]
+    points = np.asarray(points, dtype=np.float32)
     colours = np.clip(np.round(np.asarray(rgb) * 255.0), 0, 255).astype(np.uint8)
-    for i, channel in enumerate(("red", "green", "blue")):
-        table[channel] = colours[:, i]
-    table["relevancy"] = relevancy
-    header = [
-        "ply", "format binary_little_endian 1.0", f"element vertex {n}",
-        "property float x", "property float y", "property float z",
-        "property uchar red", "property uchar green", "property uchar blue", "property float relevancy", "end_header",
-    ]
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(table.tobytes())
+    columns = {axis: points[:, i] for i, axis in enumerate("xyz")}
+    columns.update({channel: colours[:, i] for i, channel in enumerate(("red", "green", "blue"))})
+    columns["relevancy"] = np.asarray(relevancy, dtype=np.float32)
+    ply.write(path, ply.vertex_array(columns))
 
 
 def read_labelled(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(points [N, 3] float64, labels [N] int64) of a PLY with x y z and an integer `label`."""
     path = Path(path)
-    header = _read_header(path)
-    props = dict(next((p for name, _, p in header.elements if name == "vertex"), []))
+    header = ply.read_header(path)
+    vertex = header.element("vertex")
+    props = dict(vertex.properties if vertex else [])
     missing = [p for p in ("x", "y", "z", "label") if p not in props]
     if missing:
         raise LangsurfError(f"{path}: a labelled point cloud needs vertex properties x y z label; missing {', '.join(missing)}")
     if props["label"][0] not in "iu":
         raise LangsurfError(f"{path}: property label is {props['label']}, not an integer type; write it as int or ushort")
-    v = _read_vertices(path, header)
+    v = ply.read_vertices(path, header)
     points = np.stack([np.asarray(v[a], dtype=np.float64) for a in "xyz"], axis=1)
     return points, np.asarray(v["label"], dtype=np.int64)
 
@@ -63,8 +53,8 @@ def read_labelled(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 def read(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(points [N, 3], rgb [N, 3] uint8, relevancy [N]) of a PLY this module wrote."""
     path = Path(path)
-    header = _read_header(path)
-    v = _read_vertices(path, header)
+    header = ply.read_header(path)
+    v = ply.read_vertices(path, header)
     try:
         return (np.stack([v[a] for a in "xyz"], 1), np.stack([v[c] for c in ("red", "green", "blue")], 1), np.asarray(v["relevancy"]))
     except ValueError as e:
