@@ -72,7 +72,8 @@ def test_export_sam_force_replaces(checkpoints: dict[str, Path], tmp_path: Path)
     result = _invoke("models", "export", "sam", "--from", str(checkpoints["sam"]), "--out", str(out), "--force", "--quiet")
     assert result.exit_code == 0, result.output
     assert not (out / "stale.txt").exists()
-    assert {"encoder.onnx", "decoder.onnx", "config.json"} <= {p.name for p in out.iterdir()}
+    assert {"encoder.onnx", "decoder_context.onnx", "decoder_prompts.onnx", "decoder_masks.onnx",
+            "config.json"} <= {p.name for p in out.iterdir()}
     options = AutoMaskOptions(points_per_side=4, pred_iou_thresh=-1.0, stability_score_thresh=0.0)
     masks = OnnxSamMaskGenerator(out, options).generate(tm.random_image(40, 50))
     assert all(m.shape == (40, 50) and m.dtype == bool for level in masks.values() for m in level)
@@ -90,6 +91,7 @@ def test_export_sam_force_replaces(checkpoints: dict[str, Path], tmp_path: Path)
         (["clip", "--from", "CLIP", "--input-size", "20"], "multiples of the patch size 8"),
         (["clip", "--from", "CLIP", "--input-size", "big"], "--input-size 'big'"),
         (["sam", "--from", "SAM", "--input-size", "64"], "applies to clip only"),
+        (["clip", "--from", "CLIP", "--quantize"], "--quantize applies to sam only"),
     ],
 )
 def test_export_bad_input(checkpoints: dict[str, Path], tmp_path: Path, args: list[str], message: str) -> None:

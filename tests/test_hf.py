@@ -60,8 +60,10 @@ def test_sam_masks_and_agreement_with_onnx(sam: tuple[Path, Path]) -> None:
     onnx = OnnxSamMaskGenerator(onnx_dir, EVERYTHING)
     pixels, _ = sam_pixels(tm.random_image(45, 60), generator.input_size, generator._mean, generator._std)
     points = np.array([[5.0, 7.0], [40.0, 20.0], [60.0, 60.0]], np.float32)
-    hf_masks, hf_iou = generator._decode(generator._embed(pixels), points)
-    onnx_masks, onnx_iou = onnx._decode(onnx._embed(pixels), points)
+    rows = np.arange(len(points))
+    hf_iou, hf_state = generator.prompts(generator.context(generator._embed(pixels)), points)
+    onnx_iou, onnx_state = onnx.prompts(onnx.context(onnx._embed(pixels)), points)
+    hf_masks, onnx_masks = generator.masks(hf_state, rows), onnx.masks(onnx_state, rows)
     np.testing.assert_allclose(hf_masks, onnx_masks, atol=1e-4, rtol=1e-4)
     np.testing.assert_allclose(hf_iou, onnx_iou, atol=1e-5)
 

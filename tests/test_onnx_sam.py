@@ -7,14 +7,15 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 import torch
 
 from langsurf.errors import LangsurfError
 from langsurf.models.base import LEVELS
 from langsurf.models.onnx_sam import (
-    AutoMaskOptions, OnnxSamMaskGenerator, automatic_masks, box_iou, box_nms, mask_boxes, point_grid, sam_pixels,
-    stability_score, upsample_logits,
+    AutoMaskOptions, OnnxSamMaskGenerator, PerPromptDecoder, automatic_masks, box_iou, box_nms, mask_boxes,
+    point_grid, prompt_batch, sam_pixels, stability_score, upsample_logits,
 )
 from tests import tiny_models as tm
 
@@ -103,8 +104,22 @@ def test_automatic_masks_with_known_decoder() -> None:
         iou[points[:, 0] > 32, 0] = 0.6  # small masks are not confident on the right half
         return logits, iou
 
-    result = automatic_masks(np.zeros((height, width, 3), np.uint8), embed, decode, 64, (0, 0, 0), (1, 1, 1),
+    calls = []
+
+    def counted(embeddings: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(len(points))
+        return decode(embeddings, points)
+
+    upscaled = []
+
+    class Decoder(PerPromptDecoder):
+        def masks(self, state: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            upscaled.append(len(rows))
+            return state[rows]
+
+    result = automatic_masks(np.zeros((height, width, 3), np.uint8), embed, Decoder(counted), 64, (0, 0, 0), (1, 1, 1),
                              AutoMaskOptions(points_per_side=4, points_per_batch=5))
+    assert calls == [5, 5, 5, 1] and upscaled == calls  # every prompt passes at level l
     assert set(result) == set(LEVELS)
     assert result["m"] == []  # predicted IoU 0.5 < 0.7
     assert len(result["l"]) == 1  # 16 copies of the whole image, NMS keeps one
@@ -138,6 +153,8 @@ def test_default_options_are_langsplat(sam_dir: Path) -> None:
 
 
 def _torch_reference(sam_dir: Path) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """The torch encoder and one-call decoder the folder was exported from: transformers' SamModel as it runs
+    it (SamDecoder, today's reference), or the plain stand-in's stages chained."""
     if tm.HAS_TRANSFORMERS:
         import transformers
 
@@ -148,24 +165,97 @@ def _torch_reference(sam_dir: Path) -> tuple[torch.nn.Module, torch.nn.Module]:
     return tm.write_tiny_sam_folder(sam_dir.parent / "again")
 
 
+def _staged(generator: OnnxSamMaskGenerator, embeddings: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The three ONNX decoder graphs chained over every prompt -> (mask logits [B, 3, m, m], iou [B, 3])."""
+    iou, state = generator.prompts(generator.context(embeddings), points)
+    return generator.masks(state, np.arange(len(points))), iou
+
+
 def _compare(folder: Path, encoder: torch.nn.Module, decoder: torch.nn.Module) -> None:
     generator = OnnxSamMaskGenerator(folder)
     pixels, _ = sam_pixels(tm.random_image(50, 64), generator.input_size, generator._mean, generator._std)
     embeddings = generator._embed(pixels)
     for batch in (1, 7):  # the point batch is a dynamic axis
         points = np.random.default_rng(batch).uniform(0, generator.input_size, (batch, 2)).astype(np.float32)
-        masks, iou = generator._decode(embeddings, points)
+        masks, iou = _staged(generator, embeddings, points)
         with torch.no_grad():
             ref_embeddings = encoder(torch.from_numpy(pixels))
             ref_masks, ref_iou = decoder(ref_embeddings, torch.from_numpy(points))
         np.testing.assert_allclose(embeddings, ref_embeddings.numpy(), atol=1e-4, rtol=1e-4)
         assert masks.shape == (batch, 3, 4 * embeddings.shape[-1], 4 * embeddings.shape[-1])
-        np.testing.assert_allclose(masks, ref_masks.numpy(), atol=1e-4, rtol=1e-4)
+        scale = max(float(np.abs(ref_masks.numpy()).max()), 1e-30)  # random tiny SAMs give logits near 1e-4
+        np.testing.assert_allclose(masks / scale, ref_masks.numpy() / scale, atol=1e-4)
         np.testing.assert_allclose(iou, ref_iou.numpy(), atol=1e-5)
 
 
 def test_onnx_equals_torch(sam_dir: Path) -> None:
     _compare(sam_dir, *_torch_reference(sam_dir))
+
+
+@pytest.mark.skipif(not tm.HAS_TRANSFORMERS, reason="transformers not installed")
+def test_staged_decoder_equals_transformers() -> None:
+    """The folded stages against transformers' SamModel, in float64 so that only a wrong fold could differ, on a
+    checkpoint whose weights are far from zero."""
+    import tempfile
+
+    import transformers
+
+    from langsurf.models.export import SamDecoder, staged_sam_decoder
+
+    with tempfile.TemporaryDirectory() as folder:
+        tm.save_tiny_sam(Path(folder), seed=3, initializer_range=0.5)
+        model = transformers.SamModel.from_pretrained(folder).eval().double()
+    embeddings = torch.randn(1, 32, 8, 8, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    points = torch.rand(9, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * tm.SAM_IMAGE_SIZE
+    with torch.no_grad():
+        ref_masks, ref_iou = SamDecoder(model)(embeddings, points)
+        masks, iou = staged_sam_decoder(model)(embeddings, points)
+    scale = float(ref_masks.abs().max())
+    assert scale > 1.0 and float(ref_iou.abs().max()) > 0.1  # weights large enough that a wrong fold would show
+    torch.testing.assert_close(masks / scale, ref_masks / scale, atol=1e-10, rtol=0)
+    torch.testing.assert_close(iou, ref_iou, atol=1e-10, rtol=0)
+
+
+def test_staged_masks_equal_one_call_masks(sam_dir: Path) -> None:
+    """automatic_masks through the staged ONNX graphs (upscaling only prompts whose IoU passes) gives the masks
+    that SAM's one-call decoder gives (every prompt upscaled), with the filters off and with an IoU threshold
+    that keeps some prompts and drops others."""
+    encoder, reference = _torch_reference(sam_dir)
+
+    def decode(embeddings: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            masks, iou = reference(torch.from_numpy(embeddings), torch.from_numpy(points))
+        return masks.numpy(), iou.numpy()
+
+    generator = OnnxSamMaskGenerator(sam_dir)
+    image = tm.random_image(45, 60, seed=4)
+    pixels, _ = sam_pixels(image, generator.input_size, generator._mean, generator._std)
+    iou = _staged(generator, generator._embed(pixels), (point_grid(6) * 48).astype(np.float32))[1]
+    median = float(np.median(iou))
+    for options in (EVERYTHING, AutoMaskOptions(points_per_side=6, points_per_batch=7, pred_iou_thresh=median,
+                                                stability_score_thresh=0.0)):
+        args = (generator.input_size, generator._mean, generator._std, options)
+        staged = automatic_masks(image, generator._embed, generator, *args)
+        one_call = automatic_masks(image, generator._embed, PerPromptDecoder(decode), *args)
+        assert sum(map(len, staged.values())) > 0
+        for level in LEVELS:
+            assert len(staged[level]) == len(one_call[level])
+            for a, b in zip(staged[level], one_call[level]):
+                assert (a != b).mean() < 0.01  # a pixel whose logit is within float rounding of 0 may flip
+
+
+def test_prompt_batch_follows_the_memory_budget() -> None:
+    options = AutoMaskOptions(points_per_batch=64, decoder_memory_mb=100)
+    assert prompt_batch(options, 0) == 64  # no estimate: the cap
+    assert prompt_batch(options, 2**20) == 64
+    assert prompt_batch(options, 4 * 2**20) == 25
+    assert prompt_batch(options, 2**30) == 1  # one prompt per call however large
+
+
+def test_bad_options() -> None:
+    for name in ("points_per_side", "points_per_batch", "decoder_memory_mb"):
+        with pytest.raises(LangsurfError, match=f"--{name.replace('_', '-')} 0: must be at least 1"):
+            AutoMaskOptions(**{name: 0})
 
 
 def test_tiny_sam_without_transformers(tmp_path: Path) -> None:
@@ -176,25 +266,67 @@ def test_tiny_sam_without_transformers(tmp_path: Path) -> None:
     assert all(m.shape == (32, 48) for level in LEVELS for m in masks[level])
 
 
+def test_quantized_encoder(tmp_path: Path) -> None:
+    """--quantize: the encoder's weights in int8, recorded in config.json and in the backend's options; its
+    embeddings stay close to the float encoder's, and the masks come out as usual."""
+    from langsurf.models.onnx_session import QUANTIZED_OPS
+
+    encoder, _ = tm.write_tiny_sam_folder(tmp_path / "sam", quantize=True)
+    assert json.loads((tmp_path / "sam" / "config.json").read_text())["encoder_quantized"] is True
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "sam" / "encoder.onnx")).graph.node}
+    assert ops & set(QUANTIZED_OPS)
+    generator = OnnxSamMaskGenerator(tmp_path / "sam", EVERYTHING)
+    assert generator.options()["encoder_quantized"] is True
+    pixels, _ = sam_pixels(tm.random_image(40, 64), generator.input_size, generator._mean, generator._std)
+    with torch.no_grad():
+        ref = encoder(torch.from_numpy(pixels)).numpy()
+    assert np.abs(generator._embed(pixels) - ref).max() < 0.1 * np.abs(ref).max()
+    assert all(m.shape == (40, 64) for level in LEVELS for m in generator.generate(tm.random_image(40, 64))[level])
+
+
+def _plain_folder(out: Path, channels: int) -> Path:
+    from langsurf.models.export import StagedSamDecoder, write_sam_folder
+
+    decoder = StagedSamDecoder(tm.TinySamContext(), tm.TinySamPrompts(channels), tm.TinySamMasks())
+    write_sam_folder(tm.TinySamEncoder(channels), decoder, tm.SAM_IMAGE_SIZE, out)
+    return out
+
+
 def test_broken_folders(sam_dir: Path, tmp_path: Path) -> None:
     folder = tmp_path / "sam"
     shutil.copytree(sam_dir, folder)
-    (folder / "decoder.onnx").write_bytes(b"garbage" * 20)
-    with pytest.raises(LangsurfError, match="decoder.onnx: not a readable ONNX model.*models export sam"):
+    (folder / "decoder_prompts.onnx").write_bytes(b"garbage" * 20)
+    with pytest.raises(LangsurfError, match="decoder_prompts.onnx: not a readable ONNX model.*models export sam"):
         OnnxSamMaskGenerator(folder)
-    shutil.copy(sam_dir / "encoder.onnx", folder / "decoder.onnx")  # an encoder where the decoder belongs
-    with pytest.raises(LangsurfError, match=r"decoder.onnx: inputs are pixel_values \(rank 4\), expected image_embeddings"):
+    shutil.copy(sam_dir / "encoder.onnx", folder / "decoder_prompts.onnx")  # an encoder where the decoder belongs
+    with pytest.raises(LangsurfError, match=r"decoder_prompts.onnx: inputs are pixel_values \(rank 4\), expected image_context"):
         OnnxSamMaskGenerator(folder)
+    other = _plain_folder(tmp_path / "other", channels=8)  # another model's decoder: other widths
+    shutil.copy(other / "decoder_prompts.onnx", folder / "decoder_prompts.onnx")
+    with pytest.raises(LangsurfError, match=r"decoder_prompts.onnx: image_context has shape \[1024, 8\], decoder_context.onnx implies"):
+        OnnxSamMaskGenerator(folder)
+    shutil.copy(sam_dir / "decoder_prompts.onnx", folder / "decoder_prompts.onnx")
     (folder / "encoder.onnx").unlink()
     with pytest.raises(LangsurfError, match="encoder.onnx: missing"):
         OnnxSamMaskGenerator(folder)
     config = json.loads((sam_dir / "config.json").read_text())
-    for name in ("encoder.onnx", "decoder.onnx"):
-        shutil.copy(sam_dir / name, folder / name)
+    shutil.copy(sam_dir / "encoder.onnx", folder / "encoder.onnx")
     (folder / "config.json").write_text(json.dumps({**config, "image_size": 1024}))
     with pytest.raises(LangsurfError, match=r"encoder.onnx: pixel_values has shape \[1, 3, 64, 64\], config.json implies \[1, 3, 1024, 1024\]"):
         OnnxSamMaskGenerator(folder)
     (folder / "config.json").write_text(json.dumps({**config, "kind": "clip"}))
     with pytest.raises(LangsurfError, match="describes a 'clip' model, not 'sam'"):
         OnnxSamMaskGenerator(folder)
+    (folder / "config.json").write_text(json.dumps({**config, "format_version": 1}))  # a folder from before the stages
+    with pytest.raises(LangsurfError, match="format_version 1, this langsurf reads 2.*models export sam"):
+        OnnxSamMaskGenerator(folder)
 
+
+def test_quantized_decoder_is_refused(sam_dir: Path, tmp_path: Path) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    folder = tmp_path / "sam"
+    shutil.copytree(sam_dir, folder)
+    quantize_dynamic(sam_dir / "decoder_prompts.onnx", folder / "decoder_prompts.onnx", weight_type=QuantType.QInt8)
+    with pytest.raises(LangsurfError, match=r"decoder_prompts.onnx: a quantised graph \(.*\); only the encoder may be quantised"):
+        OnnxSamMaskGenerator(folder)

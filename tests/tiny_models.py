@@ -4,7 +4,8 @@ With `transformers` installed they are the real architectures (CLIPModel, SamMod
 save_pretrained like a downloaded checkpoint. Without it, `TinyClip` and `TinySam` are plain torch modules:
 TinyClip has CLIPModel's layout (same attribute names, pre-norm blocks, quick-GELU), so the exporter's graphs
 run on it unchanged; TinySam only has SAM's inputs and outputs (an image encoder to a low-resolution embedding,
-a point-prompted decoder to three mask logits and their IoU predictions), enough to test the ONNX pipeline.
+a point-prompted decoder in the three stages of a SAM folder, to three mask logits and their IoU predictions),
+enough to test the ONNX pipeline.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import torch
 from tokenizers import Regex, Tokenizer, decoders, normalizers, pre_tokenizers
 from tokenizers.models import BPE
 from torch import nn
-
 
 
 def _has_transformers() -> bool:
@@ -101,7 +101,7 @@ def save_tiny_clip(folder: Path, seed: int = 0) -> Path:
     return folder
 
 
-def save_tiny_sam(folder: Path, seed: int = 0) -> Path:
+def save_tiny_sam(folder: Path, seed: int = 0, initializer_range: float = 0.02) -> Path:
     """A tiny random transformers SAM checkpoint (64 px input, 8 x 8 embeddings, 32 x 32 mask logits; windows of
     3 do not divide 8, so the export covers the padded windowed attention that ViT-B/H's 64 / 14 needs)."""
     import transformers
@@ -113,6 +113,7 @@ def save_tiny_sam(folder: Path, seed: int = 0) -> Path:
                            num_pos_feats=16, mlp_dim=64),
         prompt_encoder_config=dict(hidden_size=32, image_size=SAM_IMAGE_SIZE, patch_size=8),
         mask_decoder_config=dict(hidden_size=32, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32),
+        initializer_range=initializer_range,
     )
     model = transformers.SamModel(config).eval()
     model.save_pretrained(folder)
@@ -188,11 +189,17 @@ class TinySamEncoder(nn.Module):
         return self.net(pixel_values)
 
 
-class TinySamDecoder(nn.Module):
-    """image_embeddings [1, C, 8, 8], point_coords [B, 2] -> masks [B, 3, 32, 32], iou_predictions [B, 3].
+class TinySamContext(nn.Module):
+    """image_embeddings [1, C, 8, 8] -> image_context [1024, C]: the embeddings upsampled 4x, one row per pixel."""
 
-    A point's Fourier features pick three query vectors; each mask is the query's similarity to the upsampled
-    embeddings, so masks differ per point and per level as SAM's do."""
+    def forward(self, image_embeddings: torch.Tensor) -> torch.Tensor:
+        up = nn.functional.interpolate(image_embeddings, scale_factor=4, mode="bilinear", align_corners=False)
+        return up[0].flatten(1).T
+
+
+class TinySamPrompts(nn.Module):
+    """image_context [N, C], point_coords [B, 2] -> iou_predictions [B, 3], mask_weights [B, 3, C], image_states
+    [B, N, C]. A point's Fourier features pick three query vectors (the mask weights) and scale the image."""
 
     def __init__(self, channels: int = 16, seed: int = 0) -> None:
         super().__init__()
@@ -200,15 +207,23 @@ class TinySamDecoder(nn.Module):
         self.register_buffer("freqs", torch.randn(2, channels // 2) * 3.0)
         self.queries = nn.Linear(channels, 3 * channels)
         self.iou = nn.Linear(channels, 3)
+        self.gain = nn.Linear(channels, 1)
 
-    def forward(self, image_embeddings: torch.Tensor, point_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        b, c = point_coords.shape[0], image_embeddings.shape[1]
+    def forward(self, image_context: torch.Tensor, point_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        b, c = point_coords.shape[0], image_context.shape[1]
         angles = (point_coords / SAM_IMAGE_SIZE) @ self.freqs
         point = torch.cat([angles.sin(), angles.cos()], dim=1)  # [B, C]
-        queries = self.queries(point).view(b, 3, c)
-        up = nn.functional.interpolate(image_embeddings, scale_factor=4, mode="bilinear", align_corners=False)
-        masks = torch.einsum("bkc,chw->bkhw", queries, up[0])
-        return masks, torch.sigmoid(self.iou(point))
+        states = image_context[None] * (1 + self.gain(point))[:, None]  # [B, N, C]
+        return torch.sigmoid(self.iou(point)), self.queries(point).view(b, 3, c), states
+
+
+class TinySamMasks(nn.Module):
+    """image_states [K, N, C], mask_weights [K, 3, C] -> masks [K, 3, 32, 32]: each mask is its query's
+    similarity to the image, so masks differ per point and per level as SAM's do."""
+
+    def forward(self, image_states: torch.Tensor, mask_weights: torch.Tensor) -> torch.Tensor:
+        side = round(image_states.shape[1] ** 0.5)
+        return (mask_weights @ image_states.transpose(1, 2)).unflatten(2, (side, side))
 
 
 # --- exported folders, as the tests use them ---
@@ -225,13 +240,14 @@ def write_tiny_clip_folder(out: Path, image_size: tuple[int, int] = (CLIP_IMAGE_
     return model
 
 
-def write_tiny_sam_folder(out: Path) -> tuple[TinySamEncoder, TinySamDecoder]:
-    """Export a TinySam (no transformers needed) to `out`; returns the torch modules."""
-    from langsurf.models.export import write_sam_folder
+def write_tiny_sam_folder(out: Path, quantize: bool = False) -> tuple[TinySamEncoder, nn.Module]:
+    """Export a TinySam (no transformers needed) to `out`; returns the encoder and the StagedSamDecoder."""
+    from langsurf.models.export import StagedSamDecoder, write_sam_folder
 
     torch.manual_seed(0)
-    encoder, decoder = TinySamEncoder().eval(), TinySamDecoder().eval()
-    write_sam_folder(encoder, decoder, SAM_IMAGE_SIZE, out, source="TinySam")
+    encoder = TinySamEncoder().eval()
+    decoder = StagedSamDecoder(TinySamContext(), TinySamPrompts(), TinySamMasks()).eval()
+    write_sam_folder(encoder, decoder, SAM_IMAGE_SIZE, out, source="TinySam", quantize=quantize)
     return encoder, decoder
 
 

@@ -18,13 +18,17 @@ CLIP folder (`onnx:DIR` encoder)
   config.json   kind "clip", image_size [H, W], patch_size, grid [h, w], image_mean/std, embed_dim,
                 context_length, bos/eos/pad token ids, source.
 
-SAM folder (`onnx:DIR` mask generator)
+SAM folder (`onnx:DIR` mask generator; format_version 2)
   encoder.onnx  pixel_values [1, 3, S, S] float32 (longest side resized to S, normalised, zero-padded bottom/right)
-                -> image_embeddings [1, C, e, e].
-  decoder.onnx  image_embeddings [1, C, e, e], point_coords [B, 2] float32 (x, y in the S x S input frame; one
-                foreground point per prompt, B dynamic) -> masks [B, 3, m, m] (the three multimask logits at low
-                resolution, m = 4 e), iou_predictions [B, 3].
-  config.json   kind "sam", image_size S, image_mean/std, source.
+                -> image_embeddings [1, C, e, e]. Int8 weights with `--quantize` (config encoder_quantized).
+  SAM's prompt encoder and mask decoder (single foreground points, multimask output) in three stages, which
+  together compute what SamDecoder (transformers' one call, kept as the reference) does:
+  decoder_context.onnx  image_embeddings -> image_context [N, W] (N = e*e): what no prompt changes, once per image.
+  decoder_prompts.onnx  image_context, point_coords [B, 2] float32 (x, y in the S x S input frame, B dynamic)
+                -> iou_predictions [B, 3], mask_weights [B, 3, C/8], image_states [B, N, C].
+  decoder_masks.onnx    image_states [K, N, C], mask_weights [K, 3, C/8] -> masks [K, 3, m, m] (the three
+                multimask logits at low resolution, m = 4 e); run only for prompts whose IoU can pass.
+  config.json   kind "sam", image_size S, image_mean/std, encoder_quantized, source.
 
 Weights larger than the exporter's inline limit go to `<name>.onnx.data` beside each graph; keep them together.
 """
@@ -48,7 +52,7 @@ from torch import nn
 
 from langsurf import __version__
 from langsurf.errors import LangsurfError
-from langsurf.models.onnx_session import CONFIG_VERSION
+from langsurf.models.onnx_session import CONFIG_VERSIONS
 from langsurf.progress import Progress, no_progress
 
 OPENAI_CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -150,8 +154,9 @@ class SamEncoder(nn.Module):
 
 
 class SamDecoder(nn.Module):
-    """SAM prompt encoder + mask decoder for single foreground points: image_embeddings [1, C, e, e],
-    point_coords [B, 2] -> (mask logits [B, 3, m, m], iou_predictions [B, 3])."""
+    """SAM prompt encoder + mask decoder for single foreground points, one prompt at a time as transformers runs
+    it: image_embeddings [1, C, e, e], point_coords [B, 2] -> (mask logits [B, 3, m, m], iou_predictions [B, 3]).
+    The reference that the staged decoder below is tested against (every prompt copies the image embedding)."""
 
     def __init__(self, sam: nn.Module) -> None:
         super().__init__()
@@ -162,6 +167,177 @@ class SamDecoder(nn.Module):
         labels = torch.ones(points.shape[:3], dtype=torch.int64, device=point_coords.device)
         out = self.sam(image_embeddings=image_embeddings, input_points=points, input_labels=labels, multimask_output=True)
         return out.pred_masks[0], out.iou_scores[0]
+
+
+def _heads(x: torch.Tensor, heads: int) -> torch.Tensor:
+    """[..., T, h*d] -> [..., h, T, d]"""
+    return x.unflatten(-1, (heads, -1)).transpose(-2, -3)
+
+
+def _merge(x: torch.Tensor) -> torch.Tensor:
+    """[..., h, T, d] -> [..., T, h*d]"""
+    return x.transpose(-2, -3).flatten(-2)
+
+
+def _token_attention(attn: nn.Module, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """A SamAttention over a few tokens, [B, T, C] each -> [B, T, C] (transformers' needs a point-batch axis)."""
+    h = attn.num_attention_heads
+    q, k, v = (_heads(proj(x), h) for proj, x in ((attn.q_proj, query), (attn.k_proj, key), (attn.v_proj, value)))
+    weights = torch.softmax((q * attn.scaling) @ k.transpose(-1, -2), dim=-1)
+    return attn.out_proj(_merge(weights @ v))
+
+
+def _tokens_attend(attn: nn.Module, tokens: torch.Tensor, image: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """SAM's token -> image cross attention, folded so that no projection runs over the N image tokens:
+    softmax(q_h . (W_k,h k + b_k,h)) = softmax((W_k,h^T q_h) . k) (the bias term is constant over the keys and
+    cancels), and attn . (W_v,h x + b_v,h) = W_v,h (attn . x) + b_v,h (attention weights sum to 1).
+    tokens [B, T, C] (positional embedding added), image [B, N, C] the values' input, keys [B, N, C] = image +
+    positional embedding -> [B, T, C]."""
+    h = attn.num_attention_heads
+    q = _heads(attn.q_proj(tokens), h) * attn.scaling  # [B, h, T, d]
+    wk = attn.k_proj.weight.unflatten(0, (h, -1))  # [h, d, C]
+    folded = (q @ wk).flatten(1, 2)  # [B, h*T, C]
+    weights = torch.softmax(folded @ keys.transpose(1, 2), dim=-1)  # [B, h*T, N]
+    pooled = (weights @ image).unflatten(1, (h, -1))  # [B, h, T, C]
+    wv = attn.v_proj.weight.unflatten(0, (h, -1))  # [h, d, C]
+    values = pooled @ wv.transpose(1, 2) + attn.v_proj.bias.unflatten(0, (h, -1))[:, None]  # [B, h, T, d]
+    return attn.out_proj(_merge(values))
+
+
+def _image_attends(attn: nn.Module, queries: torch.Tensor, tokens: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """SAM's image -> token cross attention, folded so that the N image tokens meet only h*T columns: the keys
+    go into the query projection (q_h . k_h = x . (W_q,h^T k_h) + b_q,h . k_h) and the output projection into
+    the values (out_proj(sum_h attn_h v_h) = sum_h attn_h (W_o,h v_h) + b_o).
+    queries [B, N, C] = image + positional embedding (or [N, c'] already projected: the first layer's, shared),
+    tokens [B, T, C] the keys' input, values [B, T, C] -> [B, N, C]."""
+    h = attn.num_attention_heads
+    k = _heads(attn.k_proj(tokens), h) * attn.scaling  # [B, h, T, d]
+    if queries.shape[-1] == attn.q_proj.out_features:  # projected once per image
+        scores = (_heads(queries, h)[None] @ k.transpose(-1, -2)).transpose(1, 2).flatten(2)  # [B, N, h*T]
+    else:
+        wq = attn.q_proj.weight.unflatten(0, (h, -1))  # [h, d, C]
+        folded = (wq.transpose(1, 2) @ k.transpose(-1, -2)).transpose(1, 2).flatten(2)  # [B, C, h*T]
+        bias = (attn.q_proj.bias.unflatten(0, (h, -1))[:, None] @ k.transpose(-1, -2)).flatten(1)  # [B, h*T]
+        scores = queries @ folded + bias[:, None]
+    weights = torch.softmax(scores.unflatten(-1, (h, -1)), dim=-1).flatten(2)  # [B, N, h*T]
+    v = _heads(attn.v_proj(values), h)  # [B, h, T, d]
+    wo = attn.out_proj.weight.unflatten(1, (h, -1)).permute(1, 2, 0)  # [h, d, C]
+    return weights @ (v @ wo).flatten(1, 2) + attn.out_proj.bias  # [B, N, C]
+
+
+class SamContext(nn.Module):
+    """The prompt-independent part of SAM's mask decoder, once per image: image_embeddings [1, C, e, e] ->
+    image_context [N, 2C + 3c'] (N = e*e, c' = the cross attentions' width), the columns being the image tokens
+    with the no-mask embedding added, the dense positional encoding, and the first layer's key and value
+    projections (token -> image) and query projection (image -> token), which see only these."""
+
+    def __init__(self, sam: nn.Module) -> None:
+        super().__init__()
+        self.layer = sam.mask_decoder.transformer.layers[0]
+        self.register_buffer("no_mask", sam.prompt_encoder.no_mask_embed.weight.detach().clone(), persistent=False)
+        pe = sam.get_image_wide_positional_embeddings().detach()[0]  # [C, e, e]
+        self.register_buffer("pe", pe.flatten(1).T.contiguous(), persistent=False)  # [N, C]
+
+    def forward(self, image_embeddings: torch.Tensor) -> torch.Tensor:
+        x = image_embeddings[0].flatten(1).T + self.no_mask  # [N, C]
+        keys = x + self.pe
+        t2i, i2t = self.layer.cross_attn_token_to_image, self.layer.cross_attn_image_to_token
+        return torch.cat([x, self.pe, t2i.k_proj(keys), t2i.v_proj(x), i2t.q_proj(keys)], dim=1)
+
+
+class SamPrompts(nn.Module):
+    """SAM's prompt encoder and two-way transformer for single foreground points, on SamContext's output:
+    image_context [N, W], point_coords [B, 2] (x, y in the S x S input frame) -> iou_predictions [B, 3],
+    mask_weights [B, 3, C/8] (the hypernetwork outputs of the three multimask tokens), image_states [B, N, C]
+    (the image tokens after the transformer). The same arithmetic as SamDecoder up to float rounding, but the
+    image side is never copied per prompt and its large projections are folded into the few tokens'."""
+
+    def __init__(self, sam: nn.Module) -> None:
+        super().__init__()
+        decoder, prompt = sam.mask_decoder, sam.prompt_encoder
+        self.transformer = decoder.transformer
+        self.hypernetworks = decoder.output_hypernetworks_mlps
+        self.iou_head = decoder.iou_prediction_head
+        self.register_buffer("fourier", prompt.shared_embedding.positional_embedding.detach().clone(), persistent=False)
+        fixed = torch.cat([decoder.iou_token.weight, decoder.mask_tokens.weight]).detach()  # [5, C]
+        self.register_buffer("output_tokens", fixed, persistent=False)
+        self.register_buffer("point_label", prompt.point_embed[1].weight.detach().clone(), persistent=False)
+        self.register_buffer("padding", prompt.not_a_point_embed.weight.detach().clone(), persistent=False)
+        self.input_size = prompt.input_image_size
+        self.hidden = decoder.hidden_size
+        self.width = self.transformer.layers[0].cross_attn_token_to_image.internal_dim
+
+    def embed_points(self, point_coords: torch.Tensor) -> torch.Tensor:
+        """[B, 2] -> the decoder's tokens [B, 7, C]: IoU token, 4 mask tokens, the point, the padding point."""
+        coords = 2 * ((point_coords + 0.5) / self.input_size) - 1
+        angles = 2 * torch.pi * (coords @ self.fourier)
+        point = torch.cat([angles.sin(), angles.cos()], dim=1) + self.point_label  # [B, C]
+        b = point_coords.shape[0]
+        return torch.cat([self.output_tokens.expand(b, -1, -1), point[:, None], self.padding.expand(b, 1, -1)], dim=1)
+
+    def forward(self, image_context: torch.Tensor, point_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        c, w = self.hidden, self.width
+        x0, pe, k0, v0, q0 = torch.split(image_context, [c, c, w, w, w], dim=1)
+        prompt = self.embed_points(point_coords)  # [B, T, C], also the tokens' positional embedding
+        first, second = self.transformer.layers
+        # layer 0: self attention without positional embedding or residual (skip_first_layer_pe)
+        tokens = first.layer_norm1(_token_attention(first.self_attn, prompt, prompt, prompt))
+        attn = first.cross_attn_token_to_image
+        h = attn.num_attention_heads
+        q = _heads(attn.q_proj(tokens + prompt), h) * attn.scaling  # [B, h, T, d]
+        weights = torch.softmax(q @ _heads(k0, h).transpose(-1, -2), dim=-1)  # [B, h, T, N]
+        tokens = first.layer_norm2(tokens + attn.out_proj(_merge(weights @ _heads(v0, h))))
+        tokens = first.layer_norm3(tokens + first.mlp(tokens))
+        image = first.layer_norm4(x0 + _image_attends(first.cross_attn_image_to_token, q0, tokens + prompt, tokens))
+        # layer 1
+        query = tokens + prompt
+        tokens = second.layer_norm1(tokens + _token_attention(second.self_attn, query, query, tokens))
+        keys = image + pe
+        tokens = second.layer_norm2(tokens + _tokens_attend(second.cross_attn_token_to_image, tokens + prompt, image, keys))
+        tokens = second.layer_norm3(tokens + second.mlp(tokens))
+        image = second.layer_norm4(image + _image_attends(second.cross_attn_image_to_token, keys, tokens + prompt, tokens))
+        # the final token -> image attention
+        final = _tokens_attend(self.transformer.final_attn_token_to_image, tokens + prompt, image, image + pe)
+        tokens = self.transformer.layer_norm_final_attn(tokens + final)
+        iou = self.iou_head(tokens[:, 0])[:, 1:]
+        mask_weights = torch.stack([mlp(tokens[:, 1 + i]) for i, mlp in enumerate(self.hypernetworks) if i], dim=1)
+        return iou, mask_weights, image
+
+
+class SamMasks(nn.Module):
+    """SAM's mask upscaling, for the prompts worth it: image_states [K, N, C], mask_weights [K, 3, C/8] ->
+    mask logits [K, 3, 4e, 4e]."""
+
+    def __init__(self, sam: nn.Module) -> None:
+        super().__init__()
+        decoder = sam.mask_decoder
+        self.conv1, self.norm, self.conv2 = decoder.upscale_conv1, decoder.upscale_layer_norm, decoder.upscale_conv2
+        self.activation = decoder.activation
+        self.size = sam.config.prompt_encoder_config.image_embedding_size
+
+    def forward(self, image_states: torch.Tensor, mask_weights: torch.Tensor) -> torch.Tensor:
+        k, n, c = image_states.shape
+        x = image_states.transpose(1, 2).reshape(k, c, self.size, self.size)
+        x = self.activation(self.conv2(self.activation(self.norm(self.conv1(x)))))  # [K, C/8, 4e, 4e]
+        return (mask_weights @ x.flatten(2)).unflatten(2, x.shape[2:])
+
+
+class StagedSamDecoder(nn.Module):
+    """The three stages chained: image_embeddings [1, C, e, e], point_coords [B, 2] -> (mask logits
+    [B, 3, m, m], iou_predictions [B, 3]), equal to SamDecoder's. Each stage is its own graph in a SAM folder."""
+
+    def __init__(self, context: nn.Module, prompts: nn.Module, masks: nn.Module) -> None:
+        super().__init__()
+        self.context, self.prompts, self.masks = context, prompts, masks
+
+    def forward(self, image_embeddings: torch.Tensor, point_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        iou, mask_weights, states = self.prompts(self.context(image_embeddings), point_coords)
+        return self.masks(states, mask_weights), iou
+
+
+def staged_sam_decoder(sam: nn.Module) -> StagedSamDecoder:
+    """The staged decoder of a transformers SamModel."""
+    return StagedSamDecoder(SamContext(sam), SamPrompts(sam), SamMasks(sam))
 
 
 # --- writing a folder ---
@@ -175,7 +351,8 @@ class ExportResult:
     check: dict[str, float]  # graph -> max |ONNX Runtime - torch| / max |torch| on the example input
 
 
-def _check(path: Path, module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str]) -> float:
+def _check(path: Path, module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str],
+           tolerance: float = 1e-3) -> float:
     """Run the written graph in ONNX Runtime on the export's example input against the torch module: a wrong
     export is a bug, so it fails here, once, rather than as subtly wrong features later."""
     import onnxruntime as ort
@@ -186,7 +363,7 @@ def _check(path: Path, module: nn.Module, args: tuple[torch.Tensor, ...], inputs
         ref = module(*args)
     ref = [ref] if isinstance(ref, torch.Tensor) else list(ref)
     error = max(float(abs(g - r.numpy()).max() / max(float(r.abs().max()), 1e-12)) for g, r in zip(got, ref))
-    if error > 1e-3:
+    if error > tolerance:
         raise RuntimeError(f"{path.name}: ONNX Runtime differs from torch by {error:.2e} (relative) on the example input")
     return error
 
@@ -232,7 +409,7 @@ def _staged_folder(out: Path, force: bool):
 
 
 def _write_config(folder: Path, config: dict[str, Any]) -> None:
-    config = {"format_version": CONFIG_VERSION, **config, "langsurf_version": __version__}
+    config = {"format_version": CONFIG_VERSIONS[config["kind"]], **config, "langsurf_version": __version__}
     (folder / "config.json").write_text(json.dumps(config, indent=2) + "\n")
 
 
@@ -284,36 +461,63 @@ def write_clip_folder(
     return _result(out, start, check)
 
 
+def _quantize(path: Path) -> None:
+    """Replace the float graph `path` (and its .data) by ONNX Runtime's dynamic int8 quantisation of its weights."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    staged = path.with_name(f"int8.{path.name}")
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        quantize_dynamic(path, staged, weight_type=QuantType.QInt8)
+    path.with_name(path.name + ".data").unlink(missing_ok=True)
+    staged.replace(path)
+
+
 def write_sam_folder(
     encoder: nn.Module,  # SamEncoder or a module with the same inputs and outputs
-    decoder: nn.Module,  # SamDecoder or the same
+    decoder: StagedSamDecoder,  # staged_sam_decoder(model), or stages with the same inputs and outputs
     image_size: int,  # S
     out: Path,
     mean: tuple[float, ...] = IMAGENET_MEAN,
     std: tuple[float, ...] = IMAGENET_STD,
     source: str = "",
     force: bool = False,
+    quantize: bool = False,
     progress: Progress = no_progress,
 ) -> ExportResult:
-    """Export a SAM model to `out` (encoder.onnx, decoder.onnx, config.json)."""
+    """Export a SAM model to `out` (encoder.onnx, decoder_context/prompts/masks.onnx, config.json); with
+    `quantize`, the encoder's weights in int8 (the decoder stays float: quantised, it gets the masks wrong)."""
     start = time.perf_counter()
     with _staged_folder(out, force) as folder:
-        progress("export sam", 0, 2)
+        progress("export sam", 0, 4)
         pixels = torch.randn(1, 3, image_size, image_size)
         _to_onnx(encoder, (pixels,), folder / "encoder.onnx", ["pixel_values"], ["image_embeddings"])
         check = {"encoder.onnx": _check(folder / "encoder.onnx", encoder, (pixels,), ["pixel_values"])}
+        if quantize:
+            _quantize(folder / "encoder.onnx")
+            check["encoder.onnx (int8)"] = _check(folder / "encoder.onnx", encoder, (pixels,), ["pixel_values"], 0.25)
         with torch.no_grad():
             embeddings = encoder.eval()(pixels)
-        progress("export sam", 1, 2)
-        points = torch.rand(3, 2) * image_size
-        batch = torch.export.Dim("points", min=1, max=4096)
-        names = ["image_embeddings", "point_coords"]
-        _to_onnx(decoder, (embeddings, points), folder / "decoder.onnx", names, ["masks", "iou_predictions"],
-                 dynamic_shapes=({}, {0: batch}))
-        check["decoder.onnx"] = _check(folder / "decoder.onnx", decoder, (embeddings, torch.rand(5, 2) * image_size), names)
-        progress("export sam", 2, 2)
+            context = decoder.context.eval()(embeddings)
+            _, weights, states = decoder.prompts.eval()(context, torch.rand(3, 2) * image_size)
+        progress("export sam", 1, 4)
+        _to_onnx(decoder.context, (embeddings,), folder / "decoder_context.onnx", ["image_embeddings"], ["image_context"])
+        check["decoder_context.onnx"] = _check(folder / "decoder_context.onnx", decoder.context, (embeddings,), ["image_embeddings"])
+        progress("export sam", 2, 4)
+        prompts = torch.export.Dim("prompts", min=1, max=4096)
+        names = ["image_context", "point_coords"]
+        _to_onnx(decoder.prompts, (context, torch.rand(3, 2) * image_size), folder / "decoder_prompts.onnx", names,
+                 ["iou_predictions", "mask_weights", "image_states"], dynamic_shapes=({}, {0: prompts}))
+        check["decoder_prompts.onnx"] = _check(folder / "decoder_prompts.onnx", decoder.prompts,
+                                               (context, torch.rand(5, 2) * image_size), names)
+        progress("export sam", 3, 4)
+        names = ["image_states", "mask_weights"]
+        _to_onnx(decoder.masks, (states, weights), folder / "decoder_masks.onnx", names, ["masks"],
+                 dynamic_shapes=({0: prompts}, {0: prompts}))
+        check["decoder_masks.onnx"] = _check(folder / "decoder_masks.onnx", decoder.masks, (states[:2], weights[:2]), names)
+        progress("export sam", 4, 4)
         _write_config(folder, {"kind": "sam", "image_size": image_size, "image_mean": list(mean),
-                               "image_std": list(std), "source": source})
+                               "image_std": list(std), "encoder_quantized": quantize, "source": source})
     return _result(out, start, check)
 
 
@@ -398,10 +602,12 @@ def export_clip(source: str, out: Path, input_size: tuple[int, int] | None = Non
     )
 
 
-def export_sam(source: str, out: Path, force: bool = False, progress: Progress = no_progress) -> ExportResult:
-    """A transformers SAM checkpoint (folder or hub id) -> a SAM folder for `--masks onnx:DIR`."""
+def export_sam(source: str, out: Path, force: bool = False, quantize: bool = False,
+               progress: Progress = no_progress) -> ExportResult:
+    """A transformers SAM checkpoint (folder or hub id) -> a SAM folder for `--masks onnx:DIR` (`quantize`: the
+    image encoder in int8)."""
     transformers = load_transformers()
     model = from_pretrained(transformers.SamModel, source, "SAM", "sam").eval()
     mean, std = processor_mean_std(transformers, source, (IMAGENET_MEAN, IMAGENET_STD))
-    return write_sam_folder(SamEncoder(model), SamDecoder(model), model.config.vision_config.image_size, out,
-                            mean, std, source, force, progress)
+    return write_sam_folder(SamEncoder(model), staged_sam_decoder(model), model.config.vision_config.image_size, out,
+                            mean, std, source, force, quantize, progress)

@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from langsurf.models.export import (
-    IMAGENET_MEAN, IMAGENET_STD, OPENAI_CLIP_MEAN, OPENAI_CLIP_STD, ClipText, MaskClipVision, SamDecoder, SamEncoder,
-    clip_special_ids, from_pretrained, load_transformers, processor_mean_std,
+    IMAGENET_MEAN, IMAGENET_STD, OPENAI_CLIP_MEAN, OPENAI_CLIP_STD, ClipText, MaskClipVision, SamEncoder,
+    clip_special_ids, from_pretrained, load_transformers, processor_mean_std, staged_sam_decoder,
 )
 from langsurf.models.onnx_clip import clip_pixels
 from langsurf.models.onnx_sam import AutoMaskOptions, automatic_masks
@@ -65,7 +65,8 @@ class HFClipEncoder:
 
 
 class HFSamMaskGenerator:
-    """MaskGenerator over a transformers SamModel checkpoint (automatic masks as in onnx_sam.py)."""
+    """MaskGenerator over a transformers SamModel checkpoint (automatic masks as in onnx_sam.py, with the same
+    staged decoder as the ONNX graphs); it is its own onnx_sam.Decoder."""
 
     def __init__(self, name_or_dir: str, options: AutoMaskOptions = AutoMaskOptions()) -> None:
         transformers = load_transformers()
@@ -76,7 +77,9 @@ class HFSamMaskGenerator:
         self._mean, self._std = processor_mean_std(transformers, str(name_or_dir), (IMAGENET_MEAN, IMAGENET_STD))
         self._device = _device()
         self._encoder = SamEncoder(model).to(self._device).eval()
-        self._decoder = SamDecoder(model).to(self._device).eval()
+        self._decoder = staged_sam_decoder(model).to(self._device).eval()
+        size = model.config.prompt_encoder_config.image_embedding_size
+        self.bytes_per_prompt = 6 * 4 * size * size * model.config.mask_decoder_config.hidden_size
 
     def options(self) -> dict[str, object]:
         """What extract-hcam records about this backend."""
@@ -87,10 +90,20 @@ class HFSamMaskGenerator:
         return self._encoder(torch.from_numpy(pixels).to(self._device))
 
     @torch.no_grad()
-    def _decode(self, embeddings: torch.Tensor, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        masks, iou = self._decoder(embeddings, torch.from_numpy(points).to(self._device))
-        return masks.float().cpu().numpy(), iou.float().cpu().numpy()
+    def context(self, embeddings: torch.Tensor) -> torch.Tensor:
+        return self._decoder.context(embeddings)
+
+    @torch.no_grad()
+    def prompts(self, context: torch.Tensor, points: np.ndarray) -> tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]]:
+        iou, weights, states = self._decoder.prompts(context, torch.from_numpy(points).to(self._device))
+        return iou.float().cpu().numpy(), (weights, states)
+
+    @torch.no_grad()
+    def masks(self, state: tuple[torch.Tensor, torch.Tensor], rows: np.ndarray) -> np.ndarray:
+        weights, states = state
+        index = torch.from_numpy(rows).to(self._device)
+        return self._decoder.masks(states[index], weights[index]).float().cpu().numpy()
 
     def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
         """image [H, W, 3] uint8 -> {"s", "m", "l": lists of bool [H, W] masks}."""
-        return automatic_masks(image, self._embed, self._decode, self.input_size, self._mean, self._std, self.auto_options)
+        return automatic_masks(image, self._embed, self, self.input_size, self._mean, self._std, self.auto_options)

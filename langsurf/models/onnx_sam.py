@@ -5,6 +5,10 @@ with three masks (its multimask outputs, finest to coarsest in SAM's training) a
 Level s takes output 0, m output 1, l output 2. Per level: keep masks with predicted IoU > 0.7 and stability
 score >= 0.85 (the fraction of the mask that stays when the logit threshold moves by +-1), then greedy box NMS at
 IoU 0.7 ranked by predicted IoU. No crops, no hole filling: the single-image, whole-frame case.
+
+The decoder runs in three stages (see `Decoder`): what does not depend on the prompt once per image, the
+prompts in batches sized to a memory budget, and the mask upscaling only for the prompts with a predicted IoU
+that passes; the masks are those of SAM's one-call decoder (`PerPromptDecoder`, the reference).
 The folder is what `langsurf models export sam` writes (graphs in export.py).
 """
 
@@ -14,19 +18,59 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
 from langsurf.errors import LangsurfError
 from langsurf.models.base import LEVELS
-from langsurf.models.onnx_session import check_image, check_shape, export_hint, open_session, read_config
+from langsurf.models.onnx_session import (
+    check_float, check_image, check_shape, declared_shape, export_hint, open_session, read_config,
+)
 
-# embed(pixel_values [1, 3, S, S]) -> image embeddings [1, C, e, e], in whatever array type decode takes
+# embed(pixel_values [1, 3, S, S]) -> image embeddings [1, C, e, e], in whatever array type the decoder takes
 Embed = Callable[[np.ndarray], Any]
-# decode(image embeddings, point_coords [B, 2]) -> (mask logits [B, 3, m, m], iou_predictions [B, 3])
-Decode = Callable[[Any, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class Decoder(Protocol):
+    """SAM's mask decoder in three stages, so that nothing is computed per prompt that does not depend on it
+    and the costly mask upscaling runs only for prompts that can pass the filters."""
+
+    bytes_per_prompt: int  # working memory of one prompt in a call (sets the batch; 0: no limit)
+
+    def context(self, embeddings: Any) -> Any:
+        """image embeddings -> the prompt-independent state, once per image"""
+        ...
+
+    def prompts(self, context: Any, points: np.ndarray) -> tuple[np.ndarray, Any]:
+        """point_coords [B, 2] -> (iou_predictions [B, 3], per-prompt state for `masks`)"""
+        ...
+
+    def masks(self, state: Any, rows: np.ndarray) -> np.ndarray:
+        """the state of the prompts `rows` [K] -> mask logits [K, 3, m, m]"""
+        ...
+
+
+class PerPromptDecoder:
+    """A Decoder over a one-call decode(image embeddings, point_coords [B, 2]) -> (mask logits [B, 3, m, m],
+    iou_predictions [B, 3]) that upscales every prompt's masks: SAM as transformers runs it, the reference
+    that the staged decoders are compared against."""
+
+    bytes_per_prompt = 0
+
+    def __init__(self, decode: Callable[[Any, np.ndarray], tuple[np.ndarray, np.ndarray]]) -> None:
+        self._decode = decode
+
+    def context(self, embeddings: Any) -> Any:
+        return embeddings
+
+    def prompts(self, context: Any, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        logits, iou = self._decode(context, points)
+        return iou, logits
+
+    def masks(self, state: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return state[rows]
 
 
 @dataclass(frozen=True)
@@ -34,12 +78,19 @@ class AutoMaskOptions:
     """Automatic mask generation; the defaults are LangSplat's."""
 
     points_per_side: int = 32  # the prompt grid is points_per_side^2 points over the image
-    points_per_batch: int = 64  # prompts per decoder call (memory vs. call overhead)
+    points_per_batch: int = 64  # at most this many prompts per decoder call (memory vs. call overhead) ...
+    decoder_memory_mb: int = 1024  # ... and at most what fits in this much decoder working memory
     pred_iou_thresh: float = 0.7  # keep a mask whose predicted IoU is above this
     stability_score_thresh: float = 0.85  # ... and whose stability score is at least this
     stability_score_offset: float = 1.0  # logit offset of the stability score
     box_nms_thresh: float = 0.7  # drop a mask whose box overlaps a better one's above this IoU
     mask_threshold: float = 0.0  # logit above which a pixel is in the mask
+
+    def __post_init__(self) -> None:
+        for name in ("points_per_side", "points_per_batch", "decoder_memory_mb"):
+            if getattr(self, name) < 1:
+                flag = name.replace("_", "-")
+                raise LangsurfError(f"--{flag} {getattr(self, name)}: must be at least 1 (LangSplat's grid: --points-per-side 32)")
 
 
 def sam_pixels(
@@ -120,44 +171,66 @@ def box_nms(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarr
     return np.asarray(keep, dtype=np.int64)
 
 
+def prompt_batch(options: AutoMaskOptions, bytes_per_prompt: int) -> int:
+    """Prompts per decoder call: points_per_batch, fewer if that many would not fit in decoder_memory_mb."""
+    if not bytes_per_prompt:
+        return options.points_per_batch
+    return max(1, min(options.points_per_batch, options.decoder_memory_mb * 2**20 // bytes_per_prompt))
+
+
 def automatic_masks(
     image: np.ndarray,  # [H, W, 3] uint8 RGB
     embed: Embed,
-    decode: Decode,
+    decoder: Decoder,
     input_size: int,  # S
     mean: tuple[float, ...],
     std: tuple[float, ...],
     options: AutoMaskOptions,
 ) -> dict[str, list[np.ndarray]]:
-    """SAM automatic masks of one image: {"s", "m", "l": lists of bool [H, W] masks, best predicted IoU first}."""
+    """SAM automatic masks of one image: {"s", "m", "l": lists of bool [H, W] masks, best predicted IoU first}.
+    Masks wait for NMS bit-packed (1/8 of a bool array), so thousands of them fit at 640 x 480."""
     height, width = image.shape[:2]
     pixels, resized = sam_pixels(image, input_size, mean, std)
-    embeddings = embed(pixels)
+    context = decoder.context(embed(pixels))
     scale = input_size / max(height, width)
     points = (point_grid(options.points_per_side) * [width, height] * scale).astype(np.float32)
-    found: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {level: [] for level in LEVELS}  # (masks, scores)
-    for start in range(0, len(points), options.points_per_batch):
-        logits, iou = decode(embeddings, points[start : start + options.points_per_batch])
+    batch = prompt_batch(options, decoder.bytes_per_prompt)
+    found: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {level: [] for level in LEVELS}
+    for start in range(0, len(points), batch):
+        iou, state = decoder.prompts(context, points[start : start + batch])
+        confident = iou > options.pred_iou_thresh  # [B, 3]
+        rows = np.flatnonzero(confident.any(axis=1))
+        if not rows.size:
+            continue
+        logits = decoder.masks(state, rows)  # [K, 3, m, m]
         for k, level in enumerate(LEVELS):
-            confident = iou[:, k] > options.pred_iou_thresh
-            if not confident.any():
+            chosen = confident[rows, k]
+            if not chosen.any():
                 continue
-            up = upsample_logits(logits[confident, k], input_size, resized, (height, width))
+            up = upsample_logits(logits[chosen, k], input_size, resized, (height, width))
             stable = stability_score(up, options.mask_threshold, options.stability_score_offset)
             keep = stable >= options.stability_score_thresh
             masks = up[keep] > options.mask_threshold
             nonempty = masks.any(axis=(1, 2))
-            found[level].append((masks[nonempty], iou[confident, k][keep][nonempty]))
+            masks, scores = masks[nonempty], iou[rows[chosen], k][keep][nonempty]
+            found[level].append((np.packbits(masks.reshape(len(masks), -1), axis=1), mask_boxes(masks), scores))
     result: dict[str, list[np.ndarray]] = {}
     for level in LEVELS:
-        masks = np.concatenate([np.zeros((0, height, width), bool)] + [m for m, _ in found[level]])
-        scores = np.concatenate([np.zeros(0, np.float32)] + [s for _, s in found[level]])
-        result[level] = [masks[i] for i in box_nms(mask_boxes(masks), scores, options.box_nms_thresh)]
+        packed = [p for p, _, _ in found[level]]
+        boxes = np.concatenate([np.zeros((0, 4))] + [b for _, b, _ in found[level]])
+        scores = np.concatenate([np.zeros(0, np.float32)] + [s for _, _, s in found[level]])
+        packed_rows = [row for p in packed for row in p]
+        result[level] = [np.unpackbits(packed_rows[i], count=height * width).reshape(height, width).astype(bool)
+                         for i in box_nms(boxes, scores, options.box_nms_thresh)]
     return result
 
 
+DECODER_GRAPHS = ("decoder_context.onnx", "decoder_prompts.onnx", "decoder_masks.onnx")
+
+
 class OnnxSamMaskGenerator:
-    """MaskGenerator over encoder.onnx + decoder.onnx + config.json in `model_dir`."""
+    """MaskGenerator over encoder.onnx, the three decoder graphs and config.json in `model_dir`; it is its own
+    staged Decoder (see export.py for what each graph computes)."""
 
     def __init__(self, model_dir: Path, options: AutoMaskOptions = AutoMaskOptions()) -> None:
         model_dir = Path(model_dir)
@@ -165,31 +238,55 @@ class OnnxSamMaskGenerator:
         self.name = f"onnx:{model_dir}"
         self.auto_options = options
         self.source = str(config.get("source", ""))
+        self.quantized = bool(config.get("encoder_quantized", False))
         self.input_size = int(config["image_size"])
         self._mean, self._std = tuple(config["image_mean"]), tuple(config["image_std"])
+        context_path, prompts_path, masks_path = (model_dir / name for name in DECODER_GRAPHS)
+        for path in (context_path, prompts_path, masks_path):
+            check_float(path, "sam", "only the encoder may be quantised (`--quantize` does that): an int8 decoder "
+                                     "agreed on only 69% of mask signs")
         self._encoder = open_session(model_dir / "encoder.onnx", {"pixel_values": 4}, {"image_embeddings": 4}, "sam")
-        self._decoder = open_session(
-            model_dir / "decoder.onnx", {"image_embeddings": 4, "point_coords": 2},
-            {"masks": 4, "iou_predictions": 2}, "sam",
-        )
+        self._context = open_session(context_path, {"image_embeddings": 4}, {"image_context": 2}, "sam")
+        self._prompts = open_session(prompts_path, {"image_context": 2, "point_coords": 2},
+                                     {"iou_predictions": 2, "mask_weights": 3, "image_states": 3}, "sam")
+        self._masks = open_session(masks_path, {"image_states": 3, "mask_weights": 3}, {"masks": 4}, "sam")
         check_shape(self._encoder, model_dir / "encoder.onnx", "pixel_values", (1, 3, self.input_size, self.input_size), "sam")
-        levels = next(o.shape[1] for o in self._decoder.get_outputs() if o.name == "masks")
-        if isinstance(levels, int) and levels != len(LEVELS):
-            raise LangsurfError(f"{model_dir / 'decoder.onnx'}: gives {levels} masks per point, expected "
-                                f"SAM's {len(LEVELS)} multimask outputs; {export_hint('sam')}")
+        for (a, path_a), (b, path_b), name in [
+            ((self._encoder, model_dir / "encoder.onnx"), (self._context, context_path), "image_embeddings"),
+            ((self._context, context_path), (self._prompts, prompts_path), "image_context"),
+            ((self._prompts, prompts_path), (self._masks, masks_path), "image_states"),
+            ((self._prompts, prompts_path), (self._masks, masks_path), "mask_weights"),
+        ]:
+            check_shape(b, path_b, name, declared_shape(a, name), "sam", against=path_a.name)
+        for session, path, name in [(self._prompts, prompts_path, "iou_predictions"), (self._masks, masks_path, "masks")]:
+            levels = declared_shape(session, name)[1]
+            if isinstance(levels, int) and levels != len(LEVELS):
+                raise LangsurfError(f"{path}: {name} has {levels} masks per point, expected SAM's {len(LEVELS)} "
+                                    f"multimask outputs; {export_hint('sam')}")
+        states = declared_shape(self._prompts, "image_states")
+        # a prompt's image states, and about six arrays of their size while the transformer and upscaling run
+        self.bytes_per_prompt = 6 * 4 * int(np.prod([d if isinstance(d, int) else 1 for d in states[1:]]))
 
     def options(self) -> dict[str, Any]:
         """What extract-hcam records about this backend."""
-        return {"source": self.source, "input_size": self.input_size, **dataclasses.asdict(self.auto_options)}
+        return {"source": self.source, "input_size": self.input_size, "encoder_quantized": self.quantized,
+                **dataclasses.asdict(self.auto_options)}
 
     def _embed(self, pixels: np.ndarray) -> np.ndarray:
         return self._encoder.run(["image_embeddings"], {"pixel_values": pixels})[0]
 
-    def _decode(self, embeddings: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        masks, iou = self._decoder.run(["masks", "iou_predictions"],
-                                       {"image_embeddings": embeddings, "point_coords": points})
-        return masks, iou
+    def context(self, embeddings: np.ndarray) -> np.ndarray:
+        return self._context.run(["image_context"], {"image_embeddings": embeddings})[0]
+
+    def prompts(self, context: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        iou, weights, states = self._prompts.run(["iou_predictions", "mask_weights", "image_states"],
+                                                 {"image_context": context, "point_coords": points})
+        return iou, (weights, states)
+
+    def masks(self, state: tuple[np.ndarray, np.ndarray], rows: np.ndarray) -> np.ndarray:
+        weights, states = state
+        return self._masks.run(["masks"], {"image_states": states[rows], "mask_weights": weights[rows]})[0]
 
     def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
         """image [H, W, 3] uint8 -> {"s", "m", "l": lists of bool [H, W] masks}."""
-        return automatic_masks(image, self._embed, self._decode, self.input_size, self._mean, self._std, self.auto_options)
+        return automatic_masks(image, self._embed, self, self.input_size, self._mean, self._std, self.auto_options)
