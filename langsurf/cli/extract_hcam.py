@@ -16,6 +16,7 @@ def extract_hcam(
     encoder: Annotated[str, typer.Option(help="Dense feature encoder: palette (built in, colour words only), onnx:DIR or transformers:DIR_OR_ID. See `langsurf models`.")] = "palette",
     masks: Annotated[str, typer.Option(help="Mask generator: classic (built in), onnx:DIR (SAM) or transformers:DIR_OR_ID. See `langsurf models`.")] = "classic",
     max_image_size: Annotated[int, typer.Option(help="Downscale images so their longest side is at most this many pixels (0: full size). The maps in hcam.h5 have this size.")] = 640,
+    points_per_side: Annotated[int | None, typer.Option(help="SAM masks only: prompt grid of N x N points (default 32, LangSplat's). 16 decodes 4x fewer prompts, measured 2.3x faster per image (docs/models.md).")] = None,
     preview: Annotated[bool, typer.Option("--preview", help="Also write DATA/hcam_preview/<image>.png: s/m/l segments (top) and a PCA colouring of their features (bottom).")] = False,
     force: ForceOpt = False,
     quiet: QuietOpt = False,
@@ -23,9 +24,14 @@ def extract_hcam(
 ) -> None:
     """Hierarchical-Context Awareness Module: per image, dense features of the whole image averaged over every
     s/m/l mask (paper eq. 3), written to DATA/hcam.h5. Resumable: an interrupted run keeps the images done."""
-    config = ExtractHcamConfig(encoder=encoder, masks=masks, max_image_size=max_image_size, preview=preview, force=force)
+    config = ExtractHcamConfig(encoder=encoder, masks=masks, max_image_size=max_image_size,
+                               points_per_side=points_per_side, preview=preview, force=force)
     with progress_display(quiet) as progress:
         result = run_extract_hcam(data, config, progress)
+    if result.no_segment:
+        names = ", ".join(result.no_segment[:5]) + (", ..." if len(result.no_segment) > 5 else "")
+        typer.echo(f"warning: {len(result.no_segment)} of {result.images} images have no segment from --masks "
+                   f"{masks} ({names}): their features are empty", err=True)
     summary = {
         "hcam": result.path,
         "status": "up to date" if result.up_to_date else "written",

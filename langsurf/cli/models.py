@@ -62,6 +62,7 @@ def export(
     source: Annotated[str, typer.Option("--from", help="A transformers checkpoint: a local folder (save_pretrained) or a hub id such as openai/clip-vit-base-patch16 or facebook/sam-vit-base (needs internet).")],
     out: Annotated[Path, typer.Option("--out", help="Folder to write (.onnx graphs, tokenizer, config.json); use it as --encoder onnx:OUT or --masks onnx:OUT.")],
     input_size: Annotated[str | None, typer.Option("--input-size", help="clip only: the vision input, HEIGHTxWIDTH or one size, multiples of the patch size; sets the dense grid (default: the model's own, 224 -> 14x14 for ViT-B/16).")] = None,
+    quantize: Annotated[bool, typer.Option("--quantize", help="sam only: the image encoder's weights in int8 (measured 1.3-1.6x faster, 112 MB, ~5% relative error in the embeddings; the decoder stays float: quantised, it agreed on only 69% of mask signs).")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --out folder.")] = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -73,11 +74,13 @@ def export(
         raise LangsurfError(f"models export {kind!r}: choose clip or sam")
     if kind == "sam" and input_size is not None:
         raise LangsurfError("--input-size applies to clip only (SAM's input size is fixed by the model)")
+    if kind == "clip" and quantize:
+        raise LangsurfError("--quantize applies to sam only (its image encoder)")
     with progress_display(quiet) as progress:
         if kind == "clip":
             result = export_clip(source, out, _input_size(input_size), force, progress)
         else:
-            result = export_sam(source, out, force, progress)
+            result = export_sam(source, out, force, quantize, progress)
     option = "--encoder" if kind == "clip" else "--masks"
     summary = {"out": result.out, **{f"file {name}": _size(size) for name, size in result.files.items()},
                **{f"onnx vs torch {name}": f"{error:.1e}" for name, error in result.check.items()},

@@ -35,16 +35,23 @@ def make_encoder(spec: str) -> DenseEncoder:
     return _load("langsurf.models.hf", "HFClipEncoder", arg, spec, "transformers")
 
 
-def make_mask_generator(spec: str) -> MaskGenerator:
-    """A MaskGenerator from its spec: "classic", "onnx:DIR" or "transformers:DIR_OR_ID"."""
+def make_mask_generator(spec: str, points_per_side: int | None = None) -> MaskGenerator:
+    """A MaskGenerator from its spec: "classic", "onnx:DIR" or "transformers:DIR_OR_ID"; `points_per_side`
+    sets a SAM backend's prompt grid (None: its default)."""
     kind, arg = _split(spec, "masks", "classic")
     if kind == "classic":
+        if points_per_side is not None:
+            raise LangsurfError(f"--points-per-side {points_per_side}: applies to the SAM backends "
+                                "(--masks onnx:DIR or transformers:DIR_OR_ID), not to --masks classic")
         from langsurf.models.classic_masks import ClassicMaskGenerator
 
         return ClassicMaskGenerator()
+    from langsurf.models.onnx_sam import AutoMaskOptions
+
+    options = AutoMaskOptions() if points_per_side is None else AutoMaskOptions(points_per_side=points_per_side)
     if kind == "onnx":
-        return _load("langsurf.models.onnx_sam", "OnnxSamMaskGenerator", Path(arg), spec, "onnx")
-    return _load("langsurf.models.hf", "HFSamMaskGenerator", arg, spec, "transformers")
+        return _load("langsurf.models.onnx_sam", "OnnxSamMaskGenerator", Path(arg), spec, "onnx", options)
+    return _load("langsurf.models.hf", "HFSamMaskGenerator", arg, spec, "transformers", options)
 
 
 def _split(spec: str, option: str, builtin: str) -> tuple[str, str]:
@@ -57,7 +64,7 @@ def _split(spec: str, option: str, builtin: str) -> tuple[str, str]:
     raise LangsurfError(f"--{option} {spec!r}: unknown backend (choices: {choices}; see `langsurf models`)")
 
 
-def _load(module: str, cls: str, arg: object, spec: str, package: str) -> Any:
+def _load(module: str, cls: str, arg: object, spec: str, package: str, *options: object) -> Any:
     import importlib
 
     try:
@@ -65,4 +72,4 @@ def _load(module: str, cls: str, arg: object, spec: str, package: str) -> Any:
     except ImportError as e:
         hint = "pip install 'langsurf[transformers]'" if package == "transformers" else "reinstall langsurf"
         raise LangsurfError(f"{spec!r}: the {package} backend is not available in this install ({e}); {hint}") from e
-    return factory(arg)
+    return factory(arg, *options)

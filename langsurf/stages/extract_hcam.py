@@ -41,6 +41,7 @@ class ExtractHcamConfig:
     encoder: str = "palette"  # backend spec, see langsurf.models.registry
     masks: str = "classic"  # backend spec
     max_image_size: int = 640  # longest image side in pixels for features and maps; 0 = full size
+    points_per_side: int | None = None  # SAM backends: the prompt grid (None: LangSplat's 32 x 32)
     preview: bool = False  # write PNGs of the masks and a PCA colouring of the features
     force: bool = False  # recompute every image even if hcam.h5 is up to date
 
@@ -61,6 +62,7 @@ class ExtractHcamResult:
     seconds: float
     seconds_per_image: float  # over the computed images (NaN if none)
     preview_dir: Path | None
+    no_segment: list[str]  # images for which the mask generator found no segment at any level
 
 
 def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress = no_progress) -> ExtractHcamResult:
@@ -73,7 +75,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
         raise LangsurfError(f"--max-image-size {config.max_image_size}: must be positive, or 0 for full size")
     scene = scene_format.read(scene_path)
     encoder = make_encoder(config.encoder)
-    masker = make_mask_generator(config.masks)
+    masker = make_mask_generator(config.masks, config.points_per_side)
     options = _jsonable({
         "encoder": encoder.name, "encoder_options": _options_of(encoder),
         "masks": masker.name, "masks_options": _options_of(masker),
@@ -137,6 +139,9 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
 
     hcam = Hcam(encoder.name, masker.name, encoder.dim, [done[i] for i in range(len(scene.images))],
                 {"scene": file_digest(scene_path)}, options)
+    if len(_no_segment(hcam)) == len(hcam.images):  # well-formed empty levels would train nothing
+        raise LangsurfError(f"--masks {config.masks}: no segment in any of the {len(hcam.images)} images (broken or "
+                            "untrained weights?); check the model, or use --masks classic")
     hcam_format.write(out, hcam)
     shutil.rmtree(parts, ignore_errors=True)
     if preview_dir is not None:  # images reused from an earlier run get their preview too
@@ -254,7 +259,12 @@ def _result(path: Path, hcam: Hcam, computed: int, reused: int, up_to_date: bool
         seconds=time.perf_counter() - start,
         seconds_per_image=float(np.median(timings)) if timings else float("nan"),
         preview_dir=preview_dir,
+        no_segment=_no_segment(hcam),
     )
+
+
+def _no_segment(hcam: Hcam) -> list[str]:
+    return [img.name for img in hcam.images if not any(len(img.features[level]) for level in LEVELS)]
 
 
 def _options_of(backend: Any) -> dict[str, Any]:
