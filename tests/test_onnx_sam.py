@@ -194,13 +194,13 @@ def test_onnx_equals_torch(sam_dir: Path) -> None:
 
 @pytest.mark.skipif(not tm.HAS_TRANSFORMERS, reason="transformers not installed")
 def test_staged_decoder_equals_transformers() -> None:
-    """The folded stages against transformers' SamModel, in float64 so that only a wrong fold could differ, on a
-    checkpoint whose weights are far from zero."""
+    """The folded decoder stages and the blocked encoder against transformers' SamModel, in float64 so that only
+    a wrong fold could differ, on a checkpoint whose weights are far from zero."""
     import tempfile
 
     import transformers
 
-    from langsurf.models.export import SamDecoder, staged_sam_decoder
+    from langsurf.models.export import SamDecoder, SamEncoder, staged_sam_decoder
 
     with tempfile.TemporaryDirectory() as folder:
         tm.save_tiny_sam(Path(folder), seed=3, initializer_range=0.5)
@@ -210,6 +210,11 @@ def test_staged_decoder_equals_transformers() -> None:
     with torch.no_grad():
         ref_masks, ref_iou = SamDecoder(model)(embeddings, points)
         masks, iou = staged_sam_decoder(model)(embeddings, points)
+    pixels = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    with torch.no_grad():
+        ref = model.vision_encoder(pixels)[0]
+        for rows in (3, 8):  # the global attention in blocks of 3 query rows (3, 3, 2), or whole
+            torch.testing.assert_close(SamEncoder(model, rows)(pixels), ref, atol=1e-10 * float(ref.abs().max()), rtol=0)
     scale = float(ref_masks.abs().max())
     assert scale > 1.0 and float(ref_iou.abs().max()) > 0.1  # weights large enough that a wrong fold would show
     torch.testing.assert_close(masks / scale, ref_masks / scale, atol=1e-10, rtol=0)

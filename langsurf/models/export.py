@@ -142,15 +142,53 @@ class ClipText(nn.Module):
         return self.projection(x[torch.arange(x.shape[0]), eos])
 
 
-class SamEncoder(nn.Module):
-    """SAM image encoder: pixel_values [1, 3, S, S] -> image_embeddings [1, C, e, e]."""
+def _global_attention(attn: nn.Module, x: torch.Tensor, rows: int) -> torch.Tensor:
+    """transformers' SamVisionAttention (global, decomposed relative positions) of x [B, H, W, C], computed for
+    `rows` rows of queries at a time: the same numbers, but the attention (heads x N x N floats, 0.8 GB per
+    array for ViT-B at 1024 px) is never whole."""
+    b, height, width, _ = x.shape
+    heads = attn.num_attention_heads
+    qkv = attn.qkv(x).reshape(b, height * width, 3, heads, -1).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv.reshape(3, b * heads, height * width, -1).unbind(0)  # [B*heads, N, d]
+    if attn.use_rel_pos:
+        rel_h = attn.get_rel_pos(height, height, attn.rel_pos_h)  # [H, H, d]
+        rel_w = attn.get_rel_pos(width, width, attn.rel_pos_w)  # [W, W, d]
+    out = []
+    for r in range(0, height, rows):
+        query = q[:, r * width : (r + rows) * width]  # [B*heads, rows*W, d]
+        scores = (query * attn.scale) @ k.transpose(-2, -1)  # [B*heads, rows*W, N]
+        if attn.use_rel_pos:
+            grid = query.unflatten(1, (-1, width))  # [B*heads, rows, W, d]
+            bias_h = torch.einsum("bhwc,hkc->bhwk", grid, rel_h[r : r + rows])
+            bias_w = torch.einsum("bhwc,wkc->bhwk", grid, rel_w)
+            scores = scores + (bias_h[..., :, None] + bias_w[..., None, :]).flatten(1, 2).flatten(2)
+        out.append(torch.softmax(scores, dim=-1) @ v)
+    out = torch.cat(out, dim=1).reshape(b, heads, height, width, -1).permute(0, 2, 3, 1, 4).reshape(b, height, width, -1)
+    return attn.proj(out)
 
-    def __init__(self, sam: nn.Module) -> None:
+
+class SamEncoder(nn.Module):
+    """SAM image encoder: pixel_values [1, 3, S, S] -> image_embeddings [1, C, e, e]. transformers' vision encoder,
+    with its global-attention layers computed in blocks of `rows` query rows (ViT-B at 1024 px: peak RSS 4.0 GB
+    whole, less in blocks)."""
+
+    def __init__(self, sam: nn.Module, rows: int = 16) -> None:
         super().__init__()
         self.vision_encoder = sam.vision_encoder
+        self.rows = rows
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        return self.vision_encoder(pixel_values)[0]
+        vision = self.vision_encoder
+        x = vision.patch_embed(pixel_values)
+        if vision.pos_embed is not None:
+            x = x + vision.pos_embed
+        for layer in vision.layers:
+            if layer.window_size > 0:
+                x = layer(x)
+                continue
+            x = x + _global_attention(layer.attn, layer.layer_norm1(x), self.rows)
+            x = x + layer.mlp(layer.layer_norm2(x))
+        return vision.neck(x)
 
 
 class SamDecoder(nn.Module):
@@ -213,7 +251,10 @@ def _image_attends(attn: nn.Module, queries: torch.Tensor, tokens: torch.Tensor,
     h = attn.num_attention_heads
     k = _heads(attn.k_proj(tokens), h) * attn.scaling  # [B, h, T, d]
     if queries.shape[-1] == attn.q_proj.out_features:  # projected once per image
-        scores = (_heads(queries, h)[None] @ k.transpose(-1, -2)).transpose(1, 2).flatten(2)  # [B, N, h*T]
+        # the heads' keys as one block-diagonal [B, h*d, h*T] matrix, so that the scores come out [B, N, h*T]
+        eye = torch.eye(h, dtype=k.dtype, device=k.device)[:, None, :, None]  # [h, 1, h, 1]
+        blocks = (k.transpose(-1, -2)[:, :, :, None, :] * eye).flatten(1, 2).flatten(2)
+        scores = queries @ blocks
     else:
         wq = attn.q_proj.weight.unflatten(0, (h, -1))  # [h, d, C]
         folded = (wq.transpose(1, 2) @ k.transpose(-1, -2)).transpose(1, 2).flatten(2)  # [B, C, h*T]
@@ -296,11 +337,13 @@ class SamPrompts(nn.Module):
         tokens = second.layer_norm2(tokens + _tokens_attend(second.cross_attn_token_to_image, tokens + prompt, image, keys))
         tokens = second.layer_norm3(tokens + second.mlp(tokens))
         image = second.layer_norm4(image + _image_attends(second.cross_attn_image_to_token, keys, tokens + prompt, tokens))
-        # the final token -> image attention
-        final = _tokens_attend(self.transformer.final_attn_token_to_image, tokens + prompt, image, image + pe)
-        tokens = self.transformer.layer_norm_final_attn(tokens + final)
+        # the final token -> image attention, for the tokens read below: the IoU token and the multimask tokens
+        used = [0, 2, 3, 4]
+        query = (tokens + prompt)[:, used]
+        final = _tokens_attend(self.transformer.final_attn_token_to_image, query, image, image + pe)
+        tokens = self.transformer.layer_norm_final_attn(tokens[:, used] + final)
         iou = self.iou_head(tokens[:, 0])[:, 1:]
-        mask_weights = torch.stack([mlp(tokens[:, 1 + i]) for i, mlp in enumerate(self.hypernetworks) if i], dim=1)
+        mask_weights = torch.stack([mlp(tokens[:, i]) for i, mlp in enumerate(self.hypernetworks) if i], dim=1)
         return iou, mask_weights, image
 
 

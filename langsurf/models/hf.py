@@ -18,7 +18,7 @@ from langsurf.models.export import (
     clip_special_ids, from_pretrained, load_transformers, processor_mean_std, staged_sam_decoder,
 )
 from langsurf.models.onnx_clip import clip_pixels
-from langsurf.models.onnx_sam import AutoMaskOptions, automatic_masks
+from langsurf.models.onnx_sam import AutoMaskOptions, automatic_masks, prompt_bytes
 from langsurf.models.onnx_session import l2_normalize
 from langsurf.models.tokenizer import ClipTokenizer
 
@@ -79,7 +79,7 @@ class HFSamMaskGenerator:
         self._encoder = SamEncoder(model).to(self._device).eval()
         self._decoder = staged_sam_decoder(model).to(self._device).eval()
         size = model.config.prompt_encoder_config.image_embedding_size
-        self.bytes_per_prompt = 6 * 4 * size * size * model.config.mask_decoder_config.hidden_size
+        self.bytes_per_prompt = prompt_bytes(size * size * model.config.mask_decoder_config.hidden_size)
 
     def options(self) -> dict[str, object]:
         """What extract-hcam records about this backend."""

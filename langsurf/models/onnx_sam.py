@@ -171,6 +171,12 @@ def box_nms(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarr
     return np.asarray(keep, dtype=np.int64)
 
 
+def prompt_bytes(state_size: int) -> int:
+    """Decoder working memory of one prompt whose image states have `state_size` floats: about six float32
+    arrays of that size live at once in the transformer and the upscaling (SAM ViT-B: 4096 x 256 -> 24 MB)."""
+    return 6 * 4 * state_size
+
+
 def prompt_batch(options: AutoMaskOptions, bytes_per_prompt: int) -> int:
     """Prompts per decoder call: points_per_batch, fewer if that many would not fit in decoder_memory_mb."""
     if not bytes_per_prompt:
@@ -248,8 +254,8 @@ class OnnxSamMaskGenerator:
         self._encoder = open_session(model_dir / "encoder.onnx", {"pixel_values": 4}, {"image_embeddings": 4}, "sam")
         self._context = open_session(context_path, {"image_embeddings": 4}, {"image_context": 2}, "sam")
         self._prompts = open_session(prompts_path, {"image_context": 2, "point_coords": 2},
-                                     {"iou_predictions": 2, "mask_weights": 3, "image_states": 3}, "sam")
-        self._masks = open_session(masks_path, {"image_states": 3, "mask_weights": 3}, {"masks": 4}, "sam")
+                                     {"iou_predictions": 2, "mask_weights": 3, "image_states": 3}, "sam", arena=True)
+        self._masks = open_session(masks_path, {"image_states": 3, "mask_weights": 3}, {"masks": 4}, "sam", arena=True)
         check_shape(self._encoder, model_dir / "encoder.onnx", "pixel_values", (1, 3, self.input_size, self.input_size), "sam")
         for (a, path_a), (b, path_b), name in [
             ((self._encoder, model_dir / "encoder.onnx"), (self._context, context_path), "image_embeddings"),
@@ -264,8 +270,7 @@ class OnnxSamMaskGenerator:
                 raise LangsurfError(f"{path}: {name} has {levels} masks per point, expected SAM's {len(LEVELS)} "
                                     f"multimask outputs; {export_hint('sam')}")
         states = declared_shape(self._prompts, "image_states")
-        # a prompt's image states, and about six arrays of their size while the transformer and upscaling run
-        self.bytes_per_prompt = 6 * 4 * int(np.prod([d if isinstance(d, int) else 1 for d in states[1:]]))
+        self.bytes_per_prompt = prompt_bytes(int(np.prod([d if isinstance(d, int) else 1 for d in states[1:]])))
 
     def options(self) -> dict[str, Any]:
         """What extract-hcam records about this backend."""

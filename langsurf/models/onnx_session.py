@@ -57,16 +57,19 @@ def open_session(
     inputs: dict[str, int],  # input name -> rank the backend feeds
     outputs: dict[str, int],  # output name -> rank the backend reads
     kind: str,
+    arena: bool = False,
 ) -> ort.InferenceSession:
     """An ONNX Runtime session for `path`, checked to have exactly the named inputs and these outputs.
-    Without ONNX Runtime's CPU memory arena: the arena keeps the largest activations of any call for the
-    session's lifetime (SAM ViT-B: encoder 7.3 GB peak with it, 4.1 GB without, at no measurable cost)."""
+    ONNX Runtime's CPU memory arena keeps the largest activations of any call for the session's lifetime: off by
+    default (SAM ViT-B's encoder: 7.3 GB peak with it, 4.1 GB without, at no measurable cost); `arena` for a
+    graph whose calls are sized to a memory budget, where reusing its buffers instead of faulting in fresh
+    pages on every call halves the time (SAM's prompt decoder)."""
     if not path.is_file():
         raise LangsurfError(f"{path}: missing; {export_hint(kind)}")
     available = ort.get_available_providers()
     providers = [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
     options = ort.SessionOptions()
-    options.enable_cpu_mem_arena = False
+    options.enable_cpu_mem_arena = arena
     try:
         session = ort.InferenceSession(str(path), options, providers=providers)
     except Exception as e:  # ONNX Runtime raises its own pybind exception types (InvalidProtobuf, Fail, ...)
