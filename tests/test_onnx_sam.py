@@ -335,3 +335,41 @@ def test_quantized_decoder_is_refused(sam_dir: Path, tmp_path: Path) -> None:
     quantize_dynamic(sam_dir / "decoder_prompts.onnx", folder / "decoder_prompts.onnx", weight_type=QuantType.QInt8)
     with pytest.raises(LangsurfError, match=r"decoder_prompts.onnx: a quantised graph \(.*\); only the encoder may be quantised"):
         OnnxSamMaskGenerator(folder)
+
+
+# --- extract-hcam with SAM: options and images without segments ---
+
+
+def test_extract_hcam_points_per_side_and_no_segment(sam_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from langsurf.cli.main import app
+    from langsurf.stages import extract_hcam as stage
+    from tests import test_hcam
+
+    data = tmp_path / "scene"
+    test_hcam.toy_scene(data, views=2)
+    # random tiny weights: no predicted IoU passes LangSplat's 0.7, so no image has a segment
+    result = CliRunner().invoke(app, ["extract-hcam", str(data), "--masks", f"onnx:{sam_dir}", "--points-per-side", "4", "-q"])
+    assert isinstance(result.exception, LangsurfError)
+    assert "no segment in any of the 2 images" in str(result.exception) and not (data / "hcam.h5").exists()
+    for masks, message in (("classic", "applies to the SAM backends"), (f"onnx:{sam_dir}", "must be at least 1")):
+        result = CliRunner().invoke(app, ["extract-hcam", str(data), "--masks", masks, "--points-per-side", "0"])
+        assert isinstance(result.exception, LangsurfError) and message in str(result.exception)
+
+    class FirstImageOnly:  # segments in the first image only
+        name = "first-only"
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def generate(self, image: np.ndarray) -> dict[str, list[np.ndarray]]:
+            self.calls += 1
+            mask = np.zeros(image.shape[:2], bool)
+            mask[:10, :10] = True
+            return {level: [mask] if self.calls == 1 else [] for level in LEVELS}
+
+    monkeypatch.setattr(stage, "make_mask_generator", lambda spec, points_per_side=None: FirstImageOnly())
+    result = CliRunner().invoke(app, ["extract-hcam", str(data), "--force", "-q"])
+    assert result.exit_code == 0, result.output
+    assert "warning: 1 of 2 images have no segment from --masks classic (view_01.png)" in result.output

@@ -16,7 +16,7 @@ def extract_hcam(
     encoder: Annotated[str, typer.Option(help="Dense feature encoder: palette (built in, colour words only), onnx:DIR or transformers:DIR_OR_ID. See `langsurf models`.")] = "palette",
     masks: Annotated[str, typer.Option(help="Mask generator: classic (built in), onnx:DIR (SAM) or transformers:DIR_OR_ID. See `langsurf models`.")] = "classic",
     max_image_size: Annotated[int, typer.Option(help="Downscale images so their longest side is at most this many pixels (0: full size). The maps in hcam.h5 have this size.")] = 640,
-    points_per_side: Annotated[int | None, typer.Option(help="SAM masks only: prompt grid of N x N points (default 32, LangSplat's). 16 decodes 4x fewer prompts, measured 2.3x faster per image (docs/models.md).")] = None,
+    points_per_side: Annotated[int | None, typer.Option(help="SAM masks only: prompt grid of N x N points (default 32, LangSplat's). 16 decodes 4x fewer prompts: SAM ViT-B on a CPU about 1.8x faster per image, coarser masks (docs/models.md).")] = None,
     preview: Annotated[bool, typer.Option("--preview", help="Also write DATA/hcam_preview/<image>.png: s/m/l segments (top) and a PCA colouring of their features (bottom).")] = False,
     force: ForceOpt = False,
     quiet: QuietOpt = False,

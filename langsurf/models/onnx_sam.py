@@ -79,7 +79,7 @@ class AutoMaskOptions:
 
     points_per_side: int = 32  # the prompt grid is points_per_side^2 points over the image
     points_per_batch: int = 64  # at most this many prompts per decoder call (memory vs. call overhead) ...
-    decoder_memory_mb: int = 1024  # ... and at most what fits in this much decoder working memory
+    decoder_memory_mb: int = 512  # ... and at most what fits in this much decoder working memory
     pred_iou_thresh: float = 0.7  # keep a mask whose predicted IoU is above this
     stability_score_thresh: float = 0.85  # ... and whose stability score is at least this
     stability_score_offset: float = 1.0  # logit offset of the stability score
