@@ -46,9 +46,9 @@ def make_mask_generator(spec: str, points_per_side: int | None = None) -> MaskGe
         from langsurf.models.classic_masks import ClassicMaskGenerator
 
         return ClassicMaskGenerator()
-    from langsurf.models.onnx_sam import AutoMaskOptions
-
-    options = AutoMaskOptions() if points_per_side is None else AutoMaskOptions(points_per_side=points_per_side)
+    package = "onnx" if kind == "onnx" else "transformers"
+    options_type = _import("langsurf.models.onnx_sam", "AutoMaskOptions", spec, package)
+    options = options_type() if points_per_side is None else options_type(points_per_side=points_per_side)
     if kind == "onnx":
         return _load("langsurf.models.onnx_sam", "OnnxSamMaskGenerator", Path(arg), spec, "onnx", options)
     return _load("langsurf.models.hf", "HFSamMaskGenerator", arg, spec, "transformers", options)
@@ -64,12 +64,15 @@ def _split(spec: str, option: str, builtin: str) -> tuple[str, str]:
     raise LangsurfError(f"--{option} {spec!r}: unknown backend (choices: {choices}; see `langsurf models`)")
 
 
-def _load(module: str, cls: str, arg: object, spec: str, package: str, *options: object) -> Any:
+def _import(module: str, name: str, spec: str, package: str) -> Any:
     import importlib
 
     try:
-        factory = getattr(importlib.import_module(module), cls)
+        return getattr(importlib.import_module(module), name)
     except ImportError as e:
         hint = "pip install 'langsurf[transformers]'" if package == "transformers" else "reinstall langsurf"
         raise LangsurfError(f"{spec!r}: the {package} backend is not available in this install ({e}); {hint}") from e
-    return factory(arg, *options)
+
+
+def _load(module: str, cls: str, arg: object, spec: str, package: str, *options: object) -> Any:
+    return _import(module, cls, spec, package)(arg, *options)
