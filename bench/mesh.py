@@ -1,0 +1,62 @@
+"""export-mesh acceptance on a synthetic scene: Chamfer and F-score of the mesh of each stage PLY present
+against the ground-truth surface points that some training view sees, and the time of the export.
+
+    python bench/mesh.py DATA [--json]     (DATA made by `langsurf synth` and trained with `langsurf train`)
+
+Issue 20's targets: Chamfer < 1% of the visible points' bounding-box diagonal, F-score at tau = 0.05
+(normalised scene units) >= 0.8, at most 60 s for 24 views of 320x240.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from langsurf import scene_folder
+from langsurf.formats import gaussians as ply_format
+from langsurf.formats import mesh as mesh_format
+from langsurf.stages.export_mesh import ExportMeshConfig, ExportMeshPaths, run_export_mesh
+from langsurf.synth import ground_truth
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("data", type=Path)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    scene = scene_folder.read_scene(args.data / scene_folder.SCENE)
+    tau = 0.05 / scene.scale
+    gt = ground_truth.read_points(args.data)
+    rows = []
+    for stage in (1, 2, 3):
+        ply = args.data / scene_folder.stage_ply(stage)
+        if not ply.is_file():
+            continue
+        test = set(ply_format.read_provenance(ply).get("test_views", []))
+        seen = ground_truth.visible(args.data, gt.xyz, [img.name for img in scene.images if img.name not in test])
+        points = gt.xyz[seen]
+        diagonal = float(np.linalg.norm(points.max(0) - points.min(0)))
+        with tempfile.TemporaryDirectory() as tmp:
+            r = run_export_mesh(ExportMeshPaths(args.data / scene_folder.SCENE, Path(tmp) / "mesh.ply", ply), ExportMeshConfig())
+            mesh = mesh_format.read(r.out)
+        s = ground_truth.surface_scores(mesh.vertices, points, tau)
+        rows.append({
+            "stage": stage, "views": r.views, "triangles": r.triangles, "seconds": round(r.seconds, 2), "gt_points": len(points),
+            "chamfer": s.chamfer, "chamfer_of_diagonal": s.chamfer / diagonal, "precision": s.precision, "recall": s.recall,
+            "fscore": s.fscore, "tau": tau, "voxel": r.voxel_size,
+        })
+    if args.json:
+        print(json.dumps(rows))
+        return
+    print(f"stage  views  triangles  seconds  chamfer  % of diag  precision  recall  F@tau   (tau = 0.05 normalised = {tau:.3f})")
+    for r in rows:
+        print(f"{r['stage']:>5}  {r['views']:>5}  {r['triangles']:>9}  {r['seconds']:>7.1f}  {r['chamfer']:7.4f}  {100 * r['chamfer_of_diagonal']:8.2f}%"
+              f"  {r['precision']:9.3f}  {r['recall']:6.3f}  {r['fscore']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
