@@ -34,7 +34,7 @@ def _root(
 
 
 # Commands, in pipeline order. Each module defines one function per command.
-from langsurf.cli import colmap, export_mesh, extract_hcam, fit_autoencoder, info, models, query, render, synth, train  # noqa: E402
+from langsurf.cli import colmap, export_mesh, extract_hcam, fit_autoencoder, info, models, query, render, run, synth, train  # noqa: E402
 
 app.command("synth")(synth.synth)
 app.command("colmap")(colmap.colmap)
@@ -44,6 +44,7 @@ app.command("train")(train.train)
 app.command("render")(render.render)
 app.command("query")(query.query)
 app.command("export-mesh")(export_mesh.export_mesh)
+app.command("run")(run.run)
 app.add_typer(models.app, name="models")
 app.command("info")(info.info)
 

@@ -1,0 +1,233 @@
+"""`langsurf run DATA`: every stage in order, each skipped when up to date, then the report.
+
+Steps (`STEPS`, in order): colmap -> extract-hcam -> fit-autoencoder -> train 1 -> render (stage-1 renders
+against the photos) -> query (the 2D answer of each `--text`; on a `langsurf synth` scene its categories by
+default) -> export-mesh -> report (DATA/report/index.html). Stages this version does not have yet are listed in
+`PLANNED` and reported as skipped; adding one is one line in STEPS.
+
+Up to date: colmap, extract-hcam, fit-autoencoder and train keep their own key (inputs' digests + options) in
+their artifact and return at once when it matches. The other steps are keyed here: the digests of their input
+files and their options, recorded in DATA/run.json when the step finishes. A step whose inputs changed reruns,
+and so does every step after it that reads its output.
+
+Options: a TOML file (`--config run.toml`) with one table per step, whose keys are the fields of that stage's
+config dataclass, e.g. `[train-1]\\niterations = 3000` or `[export-mesh]\\nvoxel_size = 0.02`.
+
+Ctrl-C stops the step in progress with a message naming it; the next `langsurf run` continues there (training
+resumes from its checkpoint, extract-hcam keeps the images it finished).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from langsurf import report, scene_folder
+from langsurf.errors import Interrupted, LangsurfError, listing
+from langsurf.formats.common import atomic_path, file_digest
+from langsurf.progress import Progress, no_progress
+from langsurf.stages.colmap import ColmapConfig, run_colmap
+from langsurf.stages.export_mesh import ExportMeshConfig, ExportMeshPaths, newest_stage_ply, run_export_mesh
+from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
+from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
+from langsurf.stages.query import QueryConfig, QueryPaths, run_query
+from langsurf.stages.render import RenderConfig, RenderPaths, run_render
+from langsurf.stages.train import TrainConfig, TrainPaths, run_train
+
+RECORD = "run.json"
+REPORT_DIR = report.FOLDER
+MESH = "mesh.ply"
+PLANNED = ("train 2", "train 3", "query 3D / remove", "evaluate")  # not in this version: skipped with a note
+
+
+@dataclass
+class RunConfig:
+    texts: list[str] | None = None  # None: the categories of a `langsurf synth` scene, else no query
+    options: dict[str, dict[str, Any]] = field(default_factory=dict)  # step -> {config field: value}
+    force: bool = False  # redo every step
+
+
+@dataclass
+class StepResult:
+    name: str
+    status: str  # "done", "up to date" or "skipped"
+    seconds: float
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    data: Path
+    steps: list[StepResult]
+    report: Path
+
+    @property
+    def did_nothing(self) -> bool:
+        return all(s.status != "done" for s in self.steps)
+
+
+class _Context:
+    def __init__(self, data: Path, config: RunConfig, progress: Progress) -> None:
+        self.data, self.config, self.progress = data, config, progress
+        self.scene = data / scene_folder.SCENE
+        record = data / RECORD
+        self.record: dict[str, str] = json.loads(record.read_text()) if record.is_file() and not config.force else {}
+        self.results: dict[str, StepResult] = {}
+
+    def options(self, step: str, default: Any) -> Any:
+        """The stage's config dataclass `default` with the TOML table of `step` applied."""
+        given = self.config.options.get(step, {})
+        names = {f.name for f in dataclasses.fields(default)}
+        unknown = sorted(set(given) - names)
+        if unknown:
+            raise LangsurfError(f"--config [{step}]: unknown option {listing(unknown)}; the options are {', '.join(sorted(names))}")
+        return dataclasses.replace(default, **given)
+
+    def keyed(self, step: str, inputs: list[Path], options: Any, work: Callable[[], dict[str, Any]]) -> tuple[bool, dict[str, Any]]:
+        """Run `work` unless the record holds the same key for `step`: (up to date, summary)."""
+        blob = json.dumps({"inputs": {str(p): file_digest(p) for p in inputs}, "options": options}, sort_keys=True, default=str)
+        key = hashlib.sha256(blob.encode()).hexdigest()
+        previous = self.record.get(step)
+        if isinstance(previous, dict) and previous.get("key") == key:
+            return True, previous["summary"]
+        summary = work()
+        self.record[step] = {"key": key, "summary": summary}
+        with atomic_path(self.data / RECORD) as tmp:
+            tmp.write_text(json.dumps(self.record, indent=1, default=str))
+        return False, summary
+
+
+def _colmap(c: _Context) -> tuple[bool, dict[str, Any]]:
+    r = run_colmap(c.data, dataclasses.replace(c.options("colmap", ColmapConfig()), force=c.config.force), c.progress)
+    return r.up_to_date, {"source": r.source, "images": r.images, "registered": r.registered, "points": r.points,
+                          "reprojection_error": r.mean_reprojection_error}  # fmt: skip
+
+
+def _extract_hcam(c: _Context) -> tuple[bool, dict[str, Any]]:
+    r = run_extract_hcam(c.data, dataclasses.replace(c.options("extract-hcam", ExtractHcamConfig()), force=c.config.force), c.progress)
+    return r.up_to_date, {"images": r.images, "encoder": r.encoder, "masks": r.masks, "segments": r.segments}
+
+
+def _fit_autoencoder(c: _Context) -> tuple[bool, dict[str, Any]]:
+    r = run_fit_autoencoder(c.data, dataclasses.replace(c.options("fit-autoencoder", FitAutoencoderConfig()), force=c.config.force), c.progress)
+    return r.up_to_date, {"segments": r.segments, "heldout_cosine": r.heldout_cosine}
+
+
+def _train(stage: int) -> Callable[[_Context], tuple[bool, dict[str, Any]]]:
+    def step(c: _Context) -> tuple[bool, dict[str, Any]]:
+        paths = TrainPaths(scene=c.scene, out=c.data / scene_folder.stage_ply(stage))
+        config = dataclasses.replace(c.options(f"train-{stage}", TrainConfig()), stage=stage)
+        # an interrupted run left a checkpoint newer than the PLY: continue from it if it has the same key
+        resume = paths.checkpoint.is_file() and (not paths.out.is_file() or paths.checkpoint.stat().st_mtime > paths.out.stat().st_mtime)
+        try:
+            r = run_train(paths, config, c.progress, resume=resume and not c.config.force, force=c.config.force)
+        except LangsurfError as e:
+            if not resume or "checkpoint is from other inputs" not in str(e):
+                raise
+            r = run_train(paths, config, c.progress, force=c.config.force)
+        return r.up_to_date, {"gaussians": r.gaussians, "iterations": r.iterations, "test_psnr": r.test_psnr, "test_ssim": r.test_ssim}
+
+    return step
+
+
+def _render(c: _Context) -> tuple[bool, dict[str, Any]]:
+    ply, config = c.data / scene_folder.stage_ply(1), c.options("render", RenderConfig())
+
+    def work() -> dict[str, Any]:
+        r = run_render(RenderPaths(c.scene, ply, c.data / REPORT_DIR / "render"), config, c.progress)
+        return {"psnr": r.psnr, "ssim": r.ssim, "views": r.rows}
+
+    return c.keyed("render", [c.scene, ply], dataclasses.asdict(config), work)
+
+
+def texts_of(data: Path, texts: list[str] | None) -> list[str]:
+    """The queries: `texts`, or the categories of a `langsurf synth` scene (DATA/gt/scene.json), or none."""
+    if texts is not None:
+        return texts
+    meta = data / "gt/scene.json"
+    return list(json.loads(meta.read_text())["categories"]) if meta.is_file() else []
+
+
+def _query(c: _Context) -> tuple[bool, dict[str, Any]]:
+    texts, hcam = texts_of(c.data, c.config.texts), c.data / scene_folder.HCAM
+    base = c.options("query", QueryConfig(text=""))
+
+    def work() -> dict[str, Any]:
+        answers = {}
+        for text in texts:
+            r = run_query(QueryPaths(c.scene, hcam, report.query_folder(c.data / REPORT_DIR, text)), dataclasses.replace(base, text=text, force=True), c.progress)
+            answers[text] = {"max_relevancy": r.max_relevancy, "levels": r.levels, "views": r.rows}
+        return {"texts": answers}
+
+    return c.keyed("query", [c.scene, hcam], {"texts": texts, **dataclasses.asdict(base)}, work)
+
+
+def _export_mesh(c: _Context) -> tuple[bool, dict[str, Any]]:
+    ply, config = newest_stage_ply(c.data), c.options("export-mesh", ExportMeshConfig())
+
+    def work() -> dict[str, Any]:
+        r = run_export_mesh(ExportMeshPaths(c.scene, c.data / MESH, ply), config, c.progress)
+        return {"out": r.out, "ply": r.ply, "vertices": r.vertices, "triangles": r.triangles, "seconds": r.seconds}
+
+    return c.keyed("export-mesh", [c.scene, ply], dataclasses.asdict(config), work)
+
+
+def _report(c: _Context) -> tuple[bool, dict[str, Any]]:
+    keys = {name: c.record.get(name, {}).get("key") for name in ("render", "query", "export-mesh")}
+    steps = {name: dataclasses.asdict(r) for name, r in c.results.items()}
+
+    def work() -> dict[str, Any]:
+        return {"index": report.write_report(c.data, c.data / REPORT_DIR, steps, texts_of(c.data, c.config.texts))}
+
+    inputs = [c.scene, c.data / MESH] + [p for p in (c.data / scene_folder.stage_ply(1),) if p.is_file()]
+    return c.keyed("report", inputs, {"keys": keys, "version": report.REPORT_VERSION}, work)
+
+
+STEPS: list[tuple[str, Callable[[_Context], tuple[bool, dict[str, Any]]]]] = [
+    ("colmap", _colmap),
+    ("extract-hcam", _extract_hcam),
+    ("fit-autoencoder", _fit_autoencoder),
+    ("train 1", _train(1)),
+    ("render", _render),
+    ("query", _query),
+    ("export-mesh", _export_mesh),
+    ("report", _report),
+]
+
+
+def read_options(path: Path) -> dict[str, dict[str, Any]]:
+    """The per-step tables of a `--config` TOML file."""
+    try:
+        tables = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise LangsurfError(f"--config {path}: cannot read it as TOML ({e})") from e
+    steps = {name.replace(" ", "-") for name, _ in STEPS} | {"query"}
+    unknown = sorted(set(tables) - steps)
+    if unknown or not all(isinstance(v, dict) for v in tables.values()):
+        raise LangsurfError(f"--config {path}: tables must be steps ({', '.join(sorted(steps))}), got {listing(unknown) or 'a value outside a table'}")
+    return tables
+
+
+def run_pipeline(data: Path, config: RunConfig, progress: Progress = no_progress) -> RunResult:
+    """Every step of STEPS on the scene folder `data`; see the module docstring."""
+    if not data.is_dir():
+        raise LangsurfError(f"{data}: not a folder; give the scene folder (photos in DATA/images/)")
+    c = _Context(data, config, progress)
+    for name, step in STEPS:
+        start = time.perf_counter()
+        progress("run", len(c.results), len(STEPS), step=name)
+        try:
+            up_to_date, summary = step(c)
+        except (KeyboardInterrupt, Interrupted) as e:
+            detail = f": {e}" if str(e) else ""
+            raise Interrupted(f"`langsurf run` stopped in step {name}{detail}; run `langsurf run {data}` again to continue there") from e
+        c.results[name] = StepResult(name, "up to date" if up_to_date else "done", time.perf_counter() - start, summary)
+    skipped = [StepResult(name, "skipped", 0.0, {"note": "not in this version"}) for name in PLANNED]
+    return RunResult(data, list(c.results.values()) + skipped, data / REPORT_DIR / "index.html")
