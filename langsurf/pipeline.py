@@ -81,14 +81,9 @@ class _Context:
         self.record: dict[str, str] = json.loads(record.read_text()) if record.is_file() and not config.force else {}
         self.results: dict[str, StepResult] = {}
 
-    def options(self, step: str, default: Any) -> Any:
-        """The stage's config dataclass `default` with the TOML table of `step` applied."""
-        given = self.config.options.get(step, {})
-        names = {f.name for f in dataclasses.fields(default)}
-        unknown = sorted(set(given) - names)
-        if unknown:
-            raise LangsurfError(f"--config [{step}]: unknown option {listing(unknown)}; the options are {', '.join(sorted(names))}")
-        return dataclasses.replace(default, **given)
+    def options(self, step: str) -> Any:
+        """The config dataclass of `step` (OPTIONS) with the TOML table of `step` applied."""
+        return dataclasses.replace(OPTIONS[step], **self.config.options.get(step, {}))
 
     def keyed(self, step: str, inputs: list[Path], options: Any, work: Callable[[], dict[str, Any]]) -> tuple[bool, dict[str, Any]]:
         """Run `work` unless the record holds the same key for `step`: (up to date, summary)."""
@@ -105,25 +100,25 @@ class _Context:
 
 
 def _colmap(c: _Context) -> tuple[bool, dict[str, Any]]:
-    r = run_colmap(c.data, dataclasses.replace(c.options("colmap", ColmapConfig()), force=c.config.force), c.progress)
+    r = run_colmap(c.data, dataclasses.replace(c.options("colmap"), force=c.config.force), c.progress)
     return r.up_to_date, {"source": r.source, "images": r.images, "registered": r.registered, "points": r.points,
                           "reprojection_error": r.mean_reprojection_error}  # fmt: skip
 
 
 def _extract_hcam(c: _Context) -> tuple[bool, dict[str, Any]]:
-    r = run_extract_hcam(c.data, dataclasses.replace(c.options("extract-hcam", ExtractHcamConfig()), force=c.config.force), c.progress)
+    r = run_extract_hcam(c.data, dataclasses.replace(c.options("extract-hcam"), force=c.config.force), c.progress)
     return r.up_to_date, {"images": r.images, "encoder": r.encoder, "masks": r.masks, "segments": r.segments}
 
 
 def _fit_autoencoder(c: _Context) -> tuple[bool, dict[str, Any]]:
-    r = run_fit_autoencoder(c.data, dataclasses.replace(c.options("fit-autoencoder", FitAutoencoderConfig()), force=c.config.force), c.progress)
+    r = run_fit_autoencoder(c.data, dataclasses.replace(c.options("fit-autoencoder"), force=c.config.force), c.progress)
     return r.up_to_date, {"segments": r.segments, "heldout_cosine": r.heldout_cosine}
 
 
 def _train(stage: int) -> Callable[[_Context], tuple[bool, dict[str, Any]]]:
     def step(c: _Context) -> tuple[bool, dict[str, Any]]:
         paths = TrainPaths(scene=c.scene, out=c.data / scene_folder.stage_ply(stage))
-        config = dataclasses.replace(c.options(f"train-{stage}", TrainConfig()), stage=stage)
+        config = dataclasses.replace(c.options(f"train-{stage}"), stage=stage)
         # an interrupted run left a checkpoint newer than the PLY: continue from it if it has the same key
         resume = paths.checkpoint.is_file() and (not paths.out.is_file() or paths.checkpoint.stat().st_mtime > paths.out.stat().st_mtime)
         try:
@@ -138,7 +133,7 @@ def _train(stage: int) -> Callable[[_Context], tuple[bool, dict[str, Any]]]:
 
 
 def _render(c: _Context) -> tuple[bool, dict[str, Any]]:
-    ply, config = c.data / scene_folder.stage_ply(1), c.options("render", RenderConfig())
+    ply, config = c.data / scene_folder.stage_ply(1), c.options("render")
 
     def work() -> dict[str, Any]:
         r = run_render(RenderPaths(c.scene, ply, c.data / REPORT_DIR / "render"), config, c.progress)
@@ -157,7 +152,7 @@ def texts_of(data: Path, texts: list[str] | None) -> list[str]:
 
 def _query(c: _Context) -> tuple[bool, dict[str, Any]]:
     texts, hcam = texts_of(c.data, c.config.texts), c.data / scene_folder.HCAM
-    base = c.options("query", QueryConfig(text=""))
+    base = c.options("query")
 
     def work() -> dict[str, Any]:
         answers = {}
@@ -170,7 +165,7 @@ def _query(c: _Context) -> tuple[bool, dict[str, Any]]:
 
 
 def _export_mesh(c: _Context) -> tuple[bool, dict[str, Any]]:
-    ply, config = newest_stage_ply(c.data), c.options("export-mesh", ExportMeshConfig())
+    ply, config = newest_stage_ply(c.data), c.options("export-mesh")
 
     def work() -> dict[str, Any]:
         r = run_export_mesh(ExportMeshPaths(c.scene, c.data / MESH, ply), config, c.progress)
@@ -202,16 +197,26 @@ STEPS: list[tuple[str, Callable[[_Context], tuple[bool, dict[str, Any]]]]] = [
 ]
 
 
+# The TOML tables of `--config` and the stage config each one sets (its keys are the dataclass's fields).
+OPTIONS: dict[str, Any] = {
+    "colmap": ColmapConfig(), "extract-hcam": ExtractHcamConfig(), "fit-autoencoder": FitAutoencoderConfig(), "train-1": TrainConfig(),
+    "render": RenderConfig(), "query": QueryConfig(text=""), "export-mesh": ExportMeshConfig(),
+}  # fmt: skip
+
+
 def read_options(path: Path) -> dict[str, dict[str, Any]]:
-    """The per-step tables of a `--config` TOML file."""
+    """The per-step tables of a `--config` TOML file, checked against OPTIONS."""
     try:
         tables = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise LangsurfError(f"--config {path}: cannot read it as TOML ({e})") from e
-    steps = {name.replace(" ", "-") for name, _ in STEPS} | {"query"}
-    unknown = sorted(set(tables) - steps)
-    if unknown or not all(isinstance(v, dict) for v in tables.values()):
-        raise LangsurfError(f"--config {path}: tables must be steps ({', '.join(sorted(steps))}), got {listing(unknown) or 'a value outside a table'}")
+    for step, table in tables.items():
+        if step not in OPTIONS or not isinstance(table, dict):
+            raise LangsurfError(f"--config {path}: [{step}] is not a step with options; the tables are {', '.join(OPTIONS)}")
+        names = {f.name for f in dataclasses.fields(OPTIONS[step])}
+        unknown = sorted(set(table) - names)
+        if unknown:
+            raise LangsurfError(f"--config {path}: [{step}]: unknown option {listing(unknown)}; the options are {', '.join(sorted(names))}")
     return tables
 
 

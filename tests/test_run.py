@@ -1,0 +1,118 @@
+"""`langsurf run`: the steps in order on a small synthetic scene, the report page and its images, a second run that
+does nothing, Ctrl-C naming the step and continuing there, bad input; the full-size acceptance run (slow)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+
+from langsurf import pipeline
+from langsurf.errors import Interrupted, LangsurfError
+from langsurf.synth import SynthConfig, generate
+
+LANGSURF = [sys.executable, "-c", "from langsurf.cli.main import main; main()"]
+FAST = {"fit-autoencoder": {"epochs": 2}, "train-1": {"iterations": 40}}
+
+
+class _Images(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.sources: list[str] = []
+        self.remote: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        for name, value in attrs:
+            if name in ("src", "href") and value:
+                (self.remote if "://" in value or value.startswith("//") else self.sources).append(value)
+
+
+def check_report(index: Path) -> list[str]:
+    """The images the page shows; fails if one is missing or anything is fetched from elsewhere."""
+    parser = _Images()
+    parser.feed(index.read_text())
+    assert parser.remote == []
+    missing = [src for src in parser.sources if not (index.parent / src).is_file()]
+    assert missing == []
+    return parser.sources
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pipeline.RunResult]:
+    data = tmp_path_factory.mktemp("run") / "scene"
+    generate(data, SynthConfig(views=9, width=64, height=48, objects=2, supersample=1))
+    return data, pipeline.run_pipeline(data, pipeline.RunConfig(options=FAST))
+
+
+def test_every_step_runs_and_the_report_shows_them(ran: tuple[Path, pipeline.RunResult]) -> None:
+    data, result = ran
+    assert [s.name for s in result.steps] == [name for name, _ in pipeline.STEPS] + list(pipeline.PLANNED)
+    assert [s.status for s in result.steps] == ["done"] * len(pipeline.STEPS) + ["skipped"] * len(pipeline.PLANNED)
+    assert (data / "stage1.ply").is_file() and (data / "mesh.ply").is_file()
+    sources = check_report(result.report)
+    categories = json.loads((data / "gt/scene.json").read_text())["categories"]
+    for text in categories:  # the synth scene's categories are queried by default, one overlay per test view
+        assert any(src.startswith(f"query/{text}/") and src.endswith("_overlay.png") for src in sources)
+    assert "mesh.png" in sources and any(src.endswith("_compare.png") for src in sources)
+    page = result.report.read_text()
+    assert all(name in page for name, _ in pipeline.STEPS[:-1])  # the time of each step
+
+
+def test_second_run_does_nothing(ran: tuple[Path, pipeline.RunResult]) -> None:
+    data, _ = ran
+    start = time.perf_counter()
+    r = subprocess.run([*LANGSURF, "run", str(data), "--json", "--quiet", "--config", str(_toml(data.parent / "fast.toml"))], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.splitlines()[-1])
+    assert summary["done"] == 0 and time.perf_counter() - start < 30
+    assert {v["status"] for v in summary["per_step"].values()} == {"up to date", "skipped"}
+
+
+def _toml(path: Path) -> Path:
+    path.write_text("".join(f"[{step}]\n" + "".join(f"{k} = {v}\n" for k, v in opts.items()) for step, opts in FAST.items()))
+    return path
+
+
+def test_interrupt_names_the_step_and_the_next_run_continues(ran: tuple[Path, pipeline.RunResult], monkeypatch: pytest.MonkeyPatch) -> None:
+    data, _ = ran
+    (data / "mesh.ply").unlink()
+    (data / "run.json").write_text("{}")  # forget the keyed steps: render, query, export-mesh, report run again
+
+    def stop(c: object) -> None:
+        raise KeyboardInterrupt
+
+    steps = dict(pipeline.STEPS)
+    monkeypatch.setattr(pipeline, "STEPS", [(n, stop if n == "export-mesh" else f) for n, f in pipeline.STEPS])
+    with pytest.raises(Interrupted, match=r"stopped in step export-mesh; run `langsurf run .*` again to continue there"):
+        pipeline.run_pipeline(data, pipeline.RunConfig(options=FAST))
+    monkeypatch.setattr(pipeline, "STEPS", list(steps.items()))
+    again = pipeline.run_pipeline(data, pipeline.RunConfig(options=FAST))
+    status = {s.name: s.status for s in again.steps}
+    assert status["render"] == status["query"] == "up to date"  # recorded before the interruption
+    assert status["export-mesh"] == "done" and (data / "mesh.ply").is_file()
+
+
+def test_bad_input(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    r = subprocess.run([*LANGSURF, "run", str(tmp_path / "empty"), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "empty" in r.stderr
+    (tmp_path / "bad.toml").write_text("[train-1]\niteration = 3\n")
+    with pytest.raises(LangsurfError, match=r"\[train-1\]: unknown option iteration"):
+        pipeline.run_pipeline(tmp_path / "empty", pipeline.RunConfig(options=pipeline.read_options(tmp_path / "bad.toml")))
+
+
+@pytest.mark.slow
+def test_demo_scene_end_to_end(tmp_path: Path) -> None:
+    """Issue 20's acceptance run: a fresh default synthetic scene (24 views, 320x240), unattended."""
+    data = tmp_path / "demo"
+    generate(data, SynthConfig())
+    r = subprocess.run([*LANGSURF, "run", str(data), "--json", "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.splitlines()[-1])
+    assert summary["render"]["psnr"] > 24
+    check_report(Path(summary["report"]))
