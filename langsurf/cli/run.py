@@ -33,12 +33,13 @@ def run(
             print(f"  {s.name:<18} {s.status:<11} {s.seconds:8.1f} s{note}")
         if result.did_nothing:
             print("everything is up to date: nothing to do (--force redoes it all)")
+    render = next((s.summary for s in result.steps if s.name == "render"), {})
     summary = {
-        "report": result.report, "steps": len(result.steps), "done": sum(s.status == "done" for s in result.steps),
+        "test_psnr": render.get("psnr"), "test_ssim": render.get("ssim"), "report": result.report, "steps": len(result.steps), "done": sum(s.status == "done" for s in result.steps),
         "seconds": round(sum(s.seconds for s in result.steps), 2),
     }
     if as_json:
         summary["per_step"] = {s.name: {"status": s.status, "seconds": round(s.seconds, 2)} for s in result.steps}
-        summary["render"] = next((s.summary for s in result.steps if s.name == "render"), {})
+        summary["render"] = render
         summary["evaluation"] = None  # `langsurf evaluate` is not in this version
     print_summary("run", summary, as_json)
