@@ -44,18 +44,19 @@ def main() -> None:
             r = run_export_mesh(ExportMeshPaths(args.data / scene_folder.SCENE, Path(tmp) / "mesh.ply", ply), ExportMeshConfig())
             mesh = mesh_format.read(r.out)
         s = ground_truth.surface_scores(mesh.vertices, points, tau)
+        tight = ground_truth.surface_scores(mesh.vertices, points, r.voxel_size)  # a stricter view: tau = one voxel
         rows.append({
             "stage": stage, "views": r.views, "triangles": r.triangles, "seconds": round(r.seconds, 2), "gt_points": len(points),
             "chamfer": s.chamfer, "chamfer_of_diagonal": s.chamfer / diagonal, "precision": s.precision, "recall": s.recall,
-            "fscore": s.fscore, "tau": tau, "voxel": r.voxel_size,
+            "fscore": s.fscore, "tau": tau, "voxel": r.voxel_size, "fscore_voxel": tight.fscore,
         })
     if args.json:
         print(json.dumps(rows))
         return
-    print(f"stage  views  triangles  seconds  chamfer  % of diag  precision  recall  F@tau   (tau = 0.05 normalised = {tau:.3f})")
+    print(f"stage  views  triangles  seconds  chamfer  % of diag  precision  recall  F@tau  F@voxel  (tau = 0.05 normalised = {tau:.3f})")
     for r in rows:
         print(f"{r['stage']:>5}  {r['views']:>5}  {r['triangles']:>9}  {r['seconds']:>7.1f}  {r['chamfer']:7.4f}  {100 * r['chamfer_of_diagonal']:8.2f}%"
-              f"  {r['precision']:9.3f}  {r['recall']:6.3f}  {r['fscore']:.3f}")
+              f"  {r['precision']:9.3f}  {r['recall']:6.3f}  {r['fscore']:.3f}  {r['fscore_voxel']:7.3f}")
 
 
 if __name__ == "__main__":
