@@ -4,6 +4,8 @@ does nothing, Ctrl-C naming the step and continuing there, bad input; the full-s
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -95,6 +97,25 @@ def test_interrupt_names_the_step_and_the_next_run_continues(ran: tuple[Path, pi
     status = {s.name: s.status for s in again.steps}
     assert status["render"] == status["query"] == "up to date"  # recorded before the interruption
     assert status["export-mesh"] == "done" and (data / "mesh.ply").is_file()
+
+
+def test_interrupted_training_resumes_on_the_next_run(ran: tuple[Path, pipeline.RunResult], monkeypatch: pytest.MonkeyPatch) -> None:
+    data, _ = ran
+    (data / "stage1.ply").unlink()
+    options = {**FAST, "train-1": {"iterations": 60, "save_every": 0}}
+
+    def ctrl_c_at_30(task: str, done: int, total: int | None = None, **metrics: object) -> None:
+        if task == "train" and done == 30:
+            os.kill(os.getpid(), signal.SIGINT)  # the training loop's handler finishes the iteration and saves
+
+    with pytest.raises(Interrupted, match=r"stopped in step train 1: training stopped by SIGINT at iteration 30"):
+        pipeline.run_pipeline(data, pipeline.RunConfig(options=options), ctrl_c_at_30)
+    calls = []
+    real = pipeline.run_train
+    monkeypatch.setattr(pipeline, "run_train", lambda *a, **k: calls.append(k["resume"]) or real(*a, **k))
+    again = pipeline.run_pipeline(data, pipeline.RunConfig(options=options))
+    assert calls == [True] and {s.name: s.status for s in again.steps}["train 1"] == "done"
+    assert again.steps[3].summary["iterations"] == 60
 
 
 def test_bad_input(tmp_path: Path) -> None:
