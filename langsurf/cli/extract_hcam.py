@@ -18,6 +18,7 @@ def extract_hcam(
     encoder: Annotated[str, typer.Option(help="Dense feature encoder: palette (built in, colour words only), onnx:DIR or transformers:DIR_OR_ID. See `langsurf models`.")] = _D.encoder,
     masks: Annotated[str, typer.Option(help="Mask generator: classic (built in), onnx:DIR (SAM) or transformers:DIR_OR_ID. See `langsurf models`.")] = _D.masks,
     max_image_size: Annotated[int, typer.Option(help="Longest side, in px, of the images the features and masks are computed on (0: full size); the maps in hcam.h5 have this size. Not the SfM size of `colmap --max-image-size`.")] = _D.max_image_size,
+    pooling: Annotated[str, typer.Option(help="hcam: pool the whole image's dense features over each mask (the paper's HCAM); crop: LangSplat's per-mask crops, background blanked, each encoded alone (the paper's 'w/o HCAM' ablation).")] = _D.pooling,
     preview: Annotated[bool, typer.Option("--preview", help="Also write DATA/hcam_preview/<image>.png: s/m/l segments (top) and a PCA colouring of their features (bottom).")] = False,
     force: ForceOpt = False,
     quiet: QuietOpt = False,
@@ -25,7 +26,7 @@ def extract_hcam(
 ) -> None:
     """Hierarchical-Context Awareness Module: per image, dense features of the whole image averaged over every
     s/m/l mask (paper eq. 3), written to DATA/hcam.h5. Resumable: an interrupted run keeps the images done."""
-    config = ExtractHcamConfig(encoder=encoder, masks=masks, max_image_size=max_image_size, preview=preview, force=force)
+    config = ExtractHcamConfig(encoder=encoder, masks=masks, max_image_size=max_image_size, pooling=pooling, preview=preview, force=force)
     with progress_display(quiet) as progress:
         result = run_extract_hcam(data, config, progress)
     summary = {

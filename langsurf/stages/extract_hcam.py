@@ -2,7 +2,9 @@
 
 For every image of scene.h5: dense features of the whole image (so each pixel's feature sees the image's
 context), upsampled to the mask resolution, averaged over every mask of every level s, m, l and
-L2-normalised. Writes hcam.h5 (see langsurf.formats.hcam).
+L2-normalised. Writes hcam.h5 (see langsurf.formats.hcam). `pooling="crop"` is LangSplat's recipe instead (the
+paper's "w/o HCAM" ablation): each mask's bounding box is cut out with the pixels outside the mask blanked
+(black), padded to a square and encoded alone; its feature is the mean over that crop.
 
 Resumable: each finished image is written atomically to DATA/.hcam.parts/ before the next one starts; a rerun
 keeps the images already done (in a previous hcam.h5 or in the parts folder) when their file digest and the
@@ -34,6 +36,7 @@ from langsurf.models.registry import make_encoder, make_mask_generator
 from langsurf.progress import Progress, no_progress
 
 PARTS_DIR = ".hcam.parts"
+POOLINGS = ("hcam", "crop")
 PREVIEW_DIR = "hcam_preview"
 
 
@@ -42,6 +45,7 @@ class ExtractHcamConfig:
     encoder: str = "palette"  # backend spec, see langsurf.models.registry
     masks: str = "classic"  # backend spec
     max_image_size: int = 640  # longest image side in pixels for features and maps; 0 = full size
+    pooling: str = "hcam"  # "hcam": mask pooling of the whole image's dense features; "crop": LangSplat's crops
     preview: bool = False  # write PNGs of the masks and a PCA colouring of the features
     force: bool = False  # recompute every image even if hcam.h5 is up to date
 
@@ -70,6 +74,8 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
     scene_path = data / scene_folder.SCENE
     if config.max_image_size < 0:
         raise LangsurfError(f"--max-image-size {config.max_image_size}: must be positive, or 0 for full size")
+    if config.pooling not in POOLINGS:
+        raise LangsurfError(f"--pooling {config.pooling!r}: use one of {', '.join(POOLINGS)}")
     scene = scene_folder.read_scene(scene_path)
     encoder = make_encoder(config.encoder)
     masker = make_mask_generator(config.masks)
@@ -77,6 +83,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
         "encoder": encoder.name, "encoder_options": _options_of(encoder),
         "masks": masker.name, "masks_options": _options_of(masker),
         "max_image_size": config.max_image_size,
+        **({"pooling": config.pooling} if config.pooling != "hcam" else {}),  # hcam.h5 files of before stay valid
     })
     paths = [scene.image_path(data, i) for i in range(len(scene.images))]
     by_image = scene_format.verify_image_files(scene, scene_path)
@@ -124,7 +131,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
                 continue
             t0 = time.perf_counter()
             image = scene_folder.read_image(path, config.max_image_size)
-            seg, features = extract_image(image, encoder, masker)
+            seg, features = extract_image(image, encoder, masker, config.pooling)
             done[i] = HcamImage(scene.images[i].name, digests[i], seg, features)
             timings.append(time.perf_counter() - t0)
             hcam_format.write(parts / f"{i:05d}.h5", Hcam(encoder.name, masker.name, encoder.dim, [done[i]], {"scene": ""}, options))
@@ -150,15 +157,45 @@ def extract_image(
     image: np.ndarray,  # [H, W, 3] uint8 RGB
     encoder: DenseEncoder,
     masker: MaskGenerator,
+    pooling: str = "hcam",
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Segment maps (level -> [H, W] int32) and pooled features (level -> [M, D] float32) of one image."""
     h, w = image.shape[:2]
-    dense = upsample(encoder.encode_image(image), h, w)
     masks = masker.generate(image)
     seg, feats = {}, {}
+    if pooling == "crop":
+        for level in LEVELS:
+            crops = crop_features(image, masks[level], encoder)  # [M, D], one row per mask, pooled alone
+            seg[level], feats[level] = pool_masks(crops.T[:, None, :], masks[level], per_mask=True)
+        return seg, feats
+    dense = upsample(encoder.encode_image(image), h, w)
     for level in LEVELS:
         seg[level], feats[level] = pool_masks(dense, masks[level])
     return seg, feats
+
+
+def crop_features(
+    image: np.ndarray,  # [H, W, 3] uint8 RGB
+    masks: list[np.ndarray],  # M bool [H, W]
+    encoder: DenseEncoder,
+) -> np.ndarray:
+    """[M, D] LangSplat's per-mask features: the mask's bounding box with the rest blanked (black), padded to a
+    square, encoded alone and averaged over the crop (zeros for an empty mask)."""
+    rows = []
+    for m in masks:
+        ys, xs = np.nonzero(m)
+        if len(ys) == 0:
+            rows.append(np.zeros(encoder.dim, np.float32))
+            continue
+        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        crop = np.where(m[y0:y1, x0:x1, None], image[y0:y1, x0:x1], 0).astype(np.uint8)
+        side = max(crop.shape[:2])
+        square = np.zeros((side, side, 3), np.uint8)
+        oy, ox = (side - crop.shape[0]) // 2, (side - crop.shape[1]) // 2
+        square[oy : oy + crop.shape[0], ox : ox + crop.shape[1]] = crop
+        f = encoder.encode_image(square)
+        rows.append(f.reshape(f.shape[0], -1).mean(axis=1))
+    return np.stack(rows).astype(np.float32) if rows else np.zeros((0, encoder.dim), np.float32)
 
 
 def upsample(features: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -170,8 +207,9 @@ def upsample(features: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def pool_masks(
-    features: np.ndarray,  # [D, H, W] dense features at mask resolution
+    features: np.ndarray,  # [D, H, W] dense features at mask resolution, or with per_mask [D, 1, M]
     masks: list[np.ndarray],  # M bool [H, W]
+    per_mask: bool = False,  # features[:, 0, j] is mask j's feature already (crop pooling)
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 3: each mask's average feature, L2-normalised, and the level's disjoint segment map.
 
@@ -179,7 +217,8 @@ def pool_masks(
     none) and features [M', D] float32, where M' drops empty masks and masks hidden entirely by smaller ones.
     Each feature is pooled over its whole mask, including the pixels a smaller mask covers in `seg`.
     """
-    d, h, w = features.shape
+    d = features.shape[0]
+    h, w = masks[0].shape if per_mask and masks else features.shape[1:]
     pixels = [np.flatnonzero(m) for m in masks]  # each mask's pixel indices into the flattened image
     areas = np.array([len(p) for p in pixels], dtype=np.int64)
     order = [int(i) for i in np.argsort(-areas, kind="stable") if areas[i] > 0]
@@ -193,6 +232,9 @@ def pool_masks(
     kept = [order[r] for r in visible]
     if not kept:
         return seg, np.zeros((0, d), dtype=np.float32)
+    if per_mask:
+        pooled = np.ascontiguousarray(features[:, 0, kept].T, dtype=np.float32)
+        return seg, pooled / np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-12)
     # the sum over each mask as one sparse [M', H*W] x [H*W, D] product
     indptr = np.concatenate([[0], np.cumsum(areas[kept])])
     indices = np.concatenate([pixels[i] for i in kept])
