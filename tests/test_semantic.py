@@ -96,3 +96,13 @@ def test_nearest_neighbours_match_brute_force_and_graph_refreshes() -> None:
     assert graph.get(moved, 5) is first  # not yet due
     assert not torch.equal(graph.get(moved, 10), first)  # due: rebuilt on the moved points
     assert graph.get(means[:50], 11).shape == (50, 5)  # pruned: rebuilt at once
+
+
+def test_spatial_loss_on_anchors_is_their_share_of_the_mean() -> None:
+    g = torch.Generator().manual_seed(3)
+    lat = torch.randn(20, 9, generator=g, dtype=torch.float64)
+    nbr = torch.from_numpy(semantic.nearest_neighbours(np.random.default_rng(1).random((20, 3)), 4))
+    anchors = torch.tensor([0, 5, 5, 17])
+    per_row = torch.stack([semantic.spatial_loss(lat, nbr, 0.2, anchors=torch.tensor([j])) for j in range(20)])
+    torch.testing.assert_close(per_row.mean(), semantic.spatial_loss(lat, nbr, 0.2))
+    torch.testing.assert_close(per_row[anchors].mean(), semantic.spatial_loss(lat, nbr, 0.2, anchors=anchors))

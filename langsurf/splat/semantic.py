@@ -96,15 +96,23 @@ def spatial_loss(
     latents: Tensor,  # [N, L * 3] per-Gaussian language latents, levels side by side
     neighbours: Tensor,  # [N, k] int64 indices of each Gaussian's k nearest (not itself)
     temperature: float = 0.1,
+    anchors: Tensor | None = None,  # [S] int64: only these Gaussians' terms (an unbiased estimate of the mean)
     width: int = 3,
 ) -> Tensor:
-    """L_s3d = mean over Gaussians j, neighbours k and levels of KL(p_j || p_k), p = softmax(f / T) per level."""
+    """L_s3d = mean over Gaussians j (all, or `anchors`), their neighbours k and levels of KL(p_j || p_k),
+    p = softmax(f / T) per level."""
     if latents.shape[0] == 0 or neighbours.shape[1] == 0:
         return latents.sum() * 0.0
-    log_p = torch.log_softmax(latents.reshape(latents.shape[0], -1, width) / temperature, dim=-1)  # [N, L, w]
-    log_q = log_p[neighbours]  # [N, k, L, w]
-    kl = (log_p.exp()[:, None] * (log_p[:, None] - log_q)).sum(dim=-1)  # [N, k, L]
+    rows = anchors if anchors is not None else torch.arange(latents.shape[0], device=latents.device)
+    nbr = neighbours[rows]  # [S, k]
+    log_p = _log_distribution(latents[rows], temperature, width)  # [S, L, w]
+    log_q = _log_distribution(latents[nbr], temperature, width)  # [S, k, L, w]
+    kl = (log_p.exp()[:, None] * (log_p[:, None] - log_q)).sum(dim=-1)  # [S, k, L]
     return kl.mean()
+
+
+def _log_distribution(latents: Tensor, temperature: float, width: int) -> Tensor:  # [..., L * w] -> [..., L, w]
+    return torch.log_softmax(latents.reshape(*latents.shape[:-1], -1, width) / temperature, dim=-1)
 
 
 def nearest_neighbours(points: np.ndarray, k: int) -> np.ndarray:  # [N, 3] -> [N, k] int64
