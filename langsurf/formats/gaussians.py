@@ -8,7 +8,8 @@ One `vertex` element, binary little-endian float32 properties, in this order:
     opacity                logit of the opacity
     scale_0..2             log of the standard deviations
     rot_0..3               rotation quaternion w x y z (not necessarily normalised)
-    lang_0..C-1, ins_0..C-1  optional langsurf features (stages 2 and 3), any width C, read from the header
+    lang_s_0..2, lang_m_0..2, lang_l_0..2   stage 2: the 3-d language latent per level s, m, l (other widths: lang_0..C-1)
+    ins_0..C-1             stage 3: instance features, any width C; widths are read from the header
 Header comments carry `langsurf_format_version N` and `langsurf_provenance {json}`.
 
 The reader accepts any PLY with the graphdeco properties (binary either endianness or ascii, any scalar
@@ -27,6 +28,8 @@ import numpy as np
 
 from langsurf.errors import LangsurfError
 from langsurf.formats.common import atomic_path
+from langsurf.formats.hcam import LATENT_DIM
+from langsurf.models.base import LEVELS
 
 FORMAT_VERSION = 1
 FEATURES = ("lang", "ins")
@@ -80,8 +83,24 @@ def _property_names(k_rest: int, features: dict[str, int]) -> list[str]:
     names += [f"f_rest_{i}" for i in range(3 * k_rest)]
     names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
     for feat, width in features.items():
-        names += [f"{feat}_{i}" for i in range(width)]
+        names += feature_columns(feat, width)
     return names
+
+
+def feature_columns(feat: str, width: int) -> list[str]:
+    """The PLY property names of a feature's columns: language latents of 3 per level as lang_s_0..2, lang_m_0..2,
+    lang_l_0..2 (levels s, m, l side by side); any other feature or width as feat_0 .. feat_<width-1>."""
+    if feat == "lang" and width == LATENT_DIM * len(LEVELS):
+        return [f"lang_{level}_{i}" for level in LEVELS for i in range(LATENT_DIM)]
+    return [f"{feat}_{i}" for i in range(width)]
+
+
+def _present_columns(present: set[str], feat: str) -> list[str]:
+    """The columns of `feat` in a header's properties `present` (none: [])."""
+    levelled = feature_columns(feat, LATENT_DIM * len(LEVELS))
+    if feat == "lang" and all(name in present for name in levelled):
+        return levelled
+    return [f"{feat}_{i}" for i in range(_numbered(present, feat))]
 
 
 def _numbered(present: set[str], prefix: str) -> int:
@@ -230,8 +249,8 @@ def read(path: str | os.PathLike) -> GaussianData:
 
     features = {}
     for feat in FEATURES:
-        if width := _numbered(present, feat):
-            features[feat] = cols(*[f"{feat}_{i}" for i in range(width)])
+        if names := _present_columns(present, feat):
+            features[feat] = cols(*names)
     rest = cols(*[f"f_rest_{i}" for i in range(k_rest3)]) if k_rest3 else np.zeros((n, 0), np.float32)
     data = GaussianData(
         means=cols("x", "y", "z"),
