@@ -46,6 +46,9 @@ class TrainPaths:
     scene: Path  # scene.h5; its images are found relative to its folder
     out: Path  # the PLY to write (stageN.ply); the checkpoint goes beside it (.ckpt)
     test_scene: Path | None = None  # a second scene.h5 in the same world frame whose images are all test views
+    hcam: Path | None = None  # stages 2, 3: hcam.h5 (default: beside scene.h5)
+    autoencoder: Path | None = None  # stages 2, 3: autoencoder.h5 (default: beside scene.h5)
+    previous: Path | None = None  # stages 2, 3: the PLY to start from (default: stage<N-1>.ply beside `out`)
 
     @property
     def checkpoint(self) -> Path:
@@ -76,6 +79,7 @@ class StageSpec(Protocol):
     number: int  # 1, 2 or 3: recorded in the checkpoint and the provenance
     densify: DensifyStrategy | None  # None: the Gaussian set keeps its size
     frozen: tuple[str, ...]  # parameters present but not trained
+    last_terms: dict[str, float]  # the latest `loss` call's terms by name (progress shows them)
 
     def setup(self, paths: TrainPaths) -> Setup:
         """Read and check the inputs, resolve the automatic options. Called first, once."""
@@ -190,7 +194,7 @@ def run_stage(spec: StageSpec, paths: TrainPaths, progress: Progress = no_progre
             psnr_ema = p if math.isnan(psnr_ema) else 0.9 * psnr_ema + 0.1 * p
             seconds = seconds_before + time.perf_counter() - loop_start
             cpu_seconds = cpu_before + time.process_time() - cpu_start
-            metrics: dict[str, Any] = {"loss": float(loss.detach()), "psnr": psnr_ema, "gaussians": len(g)}
+            metrics: dict[str, Any] = {"loss": float(loss.detach()), **spec.last_terms, "psnr": psnr_ema, "gaussians": len(g)}
             if s.eval_every and done % s.eval_every == 0 and s.test_views:
                 t_eval, cpu_eval = time.perf_counter(), time.process_time()
                 metrics["test_psnr"], metrics["test_ssim"] = evaluate(g, s.test_views, spec.sh_degree(it), s.background, s.backend)

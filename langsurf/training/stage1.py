@@ -99,6 +99,7 @@ class Stage1:
     def __init__(self, config: TrainConfig) -> None:
         self.config = config
         self.densify: DensifyStrategy | None = None
+        self.last_terms: dict[str, float] = {}
 
     def setup(self, paths: TrainPaths) -> Setup:
         scene = scene_folder.read_scene(paths.scene)
@@ -145,5 +146,5 @@ class Stage1:
         return render_view(g, view.camera, self.sh_degree(iteration), self.background, self.config.backend)
 
     def loss(self, g: Gaussians, view: View, out: RenderOutput, iteration: int) -> Tensor:
-        loss, _ = losses.photometric_loss(out.color, view.image, g.scales, self.scene.scale, self.loss_config)
+        loss, self.last_terms = losses.photometric_loss(out.color, view.image, g.scales, self.scene.scale, self.loss_config)
         return loss
