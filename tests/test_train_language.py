@@ -1,0 +1,168 @@
+"""`langsurf train --stage 2/3` on a tiny synthetic scene: the field learns the HCAM latents, the PLY carries
+lang_*/ins_* properties, ablation flags switch terms off, stage 3 separates instances, bad inputs are one line
+with exit code 2 and nothing written."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from langsurf.errors import LangsurfError
+from langsurf.formats import gaussians as ply_format
+from langsurf.training.common import data_to_gaussians
+from langsurf.stages.train import run_train
+from langsurf.training.loop import TrainPaths, run_stage
+from langsurf.training.stage2 import GEOMETRY_PARAMS, Stage2, Stage2Config
+from langsurf.training.stage3 import Stage3, Stage3Config, initial_instances
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny synthetic scene through stage 1: 8 views at 160x120 on a 120-degree arc (neighbour views within
+    30 degrees), three objects."""
+    from langsurf.stages.colmap import ColmapConfig, run_colmap
+    from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
+    from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
+    from langsurf.synth import SynthConfig, generate
+    from langsurf.training.stage1 import Stage1, TrainConfig
+
+    data = tmp_path_factory.mktemp("lang") / "scene"
+    generate(data, SynthConfig(seed=0, views=8, width=W, height=H, objects=3, arc=120.0, supersample=1))
+    run_colmap(data, ColmapConfig(source="colmap"))
+    run_extract_hcam(data, ExtractHcamConfig())
+    run_fit_autoencoder(data, FitAutoencoderConfig(max_steps=300))
+    run_stage(Stage1(TrainConfig(iterations=150)), TrainPaths(data / "scene.h5", data / "stage1.ply"))
+    return data
+
+
+def _stage2(data: Path, **options) -> Stage2:
+    return Stage2(Stage2Config(**options))
+
+
+def _paths(data: Path, out: str, **more) -> TrainPaths:
+    return TrainPaths(data / "scene.h5", data / out, **more)
+
+
+def _latent_error(data: Path, ply: Path) -> float:
+    """Mean over the training views of the rendered latents' L2 error against hcam.h5's (all levels)."""
+    spec = _stage2(data)
+    setup = spec.setup(_paths(data, "stage2_unused.ply", previous=data / "stage1.ply"))
+    g = data_to_gaussians(ply_format.read(ply))
+    if "lang" not in g.params:
+        g.add_feature("lang", torch.zeros(len(g), 9))
+    with torch.no_grad():
+        return float(np.mean([float(spec._semantic(spec.render(g, v, 0).channels, v)[0]) for v in setup.train_views]))
+
+
+@pytest.fixture(scope="module")
+def stage2(scene: Path) -> Path:
+    out = scene / "stage2.ply"
+    r = run_stage(_stage2(scene, iterations=80), _paths(scene, "stage2.ply"))
+    assert r.iterations == 80 and not r.up_to_date
+    return out
+
+
+def test_stage2_learns_the_latents_and_writes_lang_properties(scene: Path, stage2: Path) -> None:
+    assert _latent_error(scene, stage2) < 0.5 * _latent_error(scene, scene / "stage1.ply")
+    data = ply_format.read(stage2)
+    assert data.features["lang"].shape[1] == 9
+    header = stage2.read_bytes()[:8000].decode("latin-1")
+    assert all(f"property float lang_{lv}_{i}\n" in header for lv in "sml" for i in range(3))
+    prov = ply_format.read_provenance(stage2)
+    assert prov["stage"] == 2 and prov["encoder"] == "palette"
+    assert prov["inputs"]["autoencoder"] == prov["autoencoder"] and prov["inputs"]["stage1"]
+    again = run_stage(_stage2(scene, iterations=80), _paths(scene, "stage2.ply"))
+    assert again.up_to_date
+
+
+def test_every_term_is_computed_and_the_ablations_switch_them_off(scene: Path) -> None:
+    spec = _stage2(scene, iterations=1)
+    setup = spec.setup(_paths(scene, "stage2_unused.ply", previous=scene / "stage1.ply"))
+    g = spec.init_gaussians()
+    view = next(v for v in setup.train_views if spec.neighbours[spec.index[v.name]])
+    spec.loss(g, view, spec.render(g, view, 0), 0)
+    assert set(spec.last_terms) == {"rgb", "lat", "sg", "s3d", "normal", "mv_geo", "mv_ncc"}
+    assert all(np.isfinite(v) for v in spec.last_terms.values())
+    for flag, gone in (("geometry", {"normal", "mv_geo", "mv_ncc"}), ("grouping", {"sg"}), ("spatial", {"s3d"})):
+        ablated = _stage2(scene, iterations=1, **{flag: False})
+        ablated.setup(_paths(scene, "stage2_unused.ply", previous=scene / "stage1.ply"))
+        ablated.loss(g, view, ablated.render(g, view, 0), 0)
+        assert set(ablated.last_terms) == set(spec.last_terms) - gone, flag
+
+
+def test_langsplat_baseline_trains_only_the_latents_with_l1(scene: Path) -> None:
+    out = scene / "stage2_langsplat.ply"
+    spec = _stage2(scene, iterations=20, baseline="langsplat")
+    run_stage(spec, _paths(scene, out.name, previous=scene / "stage1.ply"))
+    assert set(spec.last_terms) == {"lat"}
+    before, after = ply_format.read(scene / "stage1.ply"), ply_format.read(out)
+    np.testing.assert_array_equal(before.means, after.means)
+    np.testing.assert_array_equal(before.opacity_logits, after.opacity_logits)
+    assert np.abs(after.features["lang"]).max() > 0
+    assert set(spec.frozen) == set(GEOMETRY_PARAMS)
+
+
+def test_initial_instances_take_the_l_level_first() -> None:
+    lang = torch.arange(18.0).reshape(2, 9)  # s = 0..2, m = 3..5, l = 6..8
+    torch.testing.assert_close(initial_instances(lang, 3), lang[:, 6:9])
+    torch.testing.assert_close(initial_instances(lang, 6), torch.cat([lang[:, 6:9], lang[:, 3:6]], 1))
+    assert initial_instances(lang, 11).shape == (2, 11) and float(initial_instances(lang, 11)[:, 9:].abs().sum()) == 0
+
+
+def test_stage3_pushes_mask_features_apart(scene: Path, stage2: Path) -> None:
+    out = scene / "stage3.ply"
+    spec = Stage3(Stage3Config(iterations=60, dmin=1.0))
+    setup = spec.setup(_paths(scene, "stage3.ply"))
+
+    def icd(g) -> float:
+        with torch.no_grad():
+            return float(np.mean([float(spec.loss(g, v, spec.render(g, v, 0), 0)) for v in setup.train_views]))
+
+    start = icd(spec.init_gaussians())
+    run_stage(Stage3(Stage3Config(iterations=60, dmin=1.0)), _paths(scene, "stage3.ply"))
+    data = ply_format.read(out)
+    assert data.features["ins"].shape[1] == 3
+    np.testing.assert_array_equal(data.features["lang"], ply_format.read(stage2).features["lang"])  # only ins trains
+    assert icd(data_to_gaussians(data)) < 0.5 * start
+
+
+def _fails(data: Path, config, match: str) -> None:
+    with pytest.raises(LangsurfError, match=match) as e:
+        run_train(TrainPaths(data / "scene.h5", data / f"stage{config.stage}.ply"), config)
+    assert "\n" not in str(e.value)
+    assert not (data / f"stage{config.stage}.ply").exists()
+
+
+def test_bad_inputs_are_one_line_and_write_nothing(scene: Path, stage2: Path, tmp_path: Path) -> None:
+    bare = tmp_path / "bare"
+    shutil.copytree(scene, bare, ignore=shutil.ignore_patterns("stage*"))
+    _fails(bare, Stage2Config(iterations=1), r"stage1.ply: not found; run `langsurf train .* --stage 1` first")
+    shutil.copy2(scene / "stage1.ply", bare / "stage1.ply")
+    with h5py.File(bare / "hcam.h5", "a") as f:  # drop the latents, as extract-hcam leaves it
+        for key in f["images"]:
+            for lv in "sml":
+                del f["images"][key][f"latent_{lv}"]
+    _fails(bare, Stage2Config(iterations=1), r"has no latents; run `langsurf fit-autoencoder")
+    shutil.copy2(scene / "hcam.h5", bare / "hcam.h5")
+    with h5py.File(bare / "autoencoder.h5", "a") as f:  # another autoencoder than the latents' one
+        f.attrs["heldout_cosine"] = 0.5
+    _fails(bare, Stage2Config(iterations=1), r"is not the autoencoder that made the latents")
+    _fails(bare, Stage3Config(iterations=1), r"stage2.ply: not found; run `langsurf train .* --stage 2` first")
+    shutil.copy2(stage2, bare / "stage2.ply")  # made with the scene's autoencoder, not this one
+    shutil.copy2(scene / "hcam.h5", bare / "hcam.h5")
+    _fails(bare, Stage3Config(iterations=1), r"is not the autoencoder that made the latents")
+
+
+def test_cli_bad_input_exit_code(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "langsurf.cli.main", "train", str(tmp_path), "--stage", "2", "-q"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "stage1.ply: not found" in r.stderr, r.stderr
