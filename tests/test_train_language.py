@@ -166,3 +166,49 @@ def test_cli_bad_input_exit_code(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "langsurf.cli.main", "train", str(tmp_path), "--stage", "2", "-q"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "stage1.ply: not found" in r.stderr, r.stderr
+
+
+def test_query_heatmaps_from_the_field(scene: Path, stage2: Path, tmp_path: Path) -> None:
+    import json
+
+    from langsurf.models import relevancy as rel
+    from langsurf.stages.query import QueryConfig, QueryPaths, run_query
+
+    categories = json.loads((scene / "gt" / "scene.json").read_text())["categories"]
+    gt = np.load(scene / "gt" / "category" / "view_000.npy")
+    k = int(np.argmax([(gt == c).sum() for c in range(len(categories))]))  # the colour with the most pixels
+    paths = QueryPaths(scene / "scene.h5", scene / "hcam.h5", tmp_path / "field", gaussians=stage2)
+    r = run_query(paths, QueryConfig(text=categories[k], views="0"))
+    summary = json.loads((tmp_path / "field" / "query.json").read_text())
+    assert summary["source"] == "field" and summary["from"] == str(stage2)
+    import cv2
+
+    mask = cv2.imread(str(tmp_path / "field" / "view_000_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    assert mask.shape == (H, W) and r.rows[0]["max_relevancy"] > 0.5
+    assert rel.iou(mask, gt == k) >= 0.5, rel.iou(mask, gt == k)
+    hcam = run_query(QueryPaths(scene / "scene.h5", scene / "hcam.h5", tmp_path / "hcam"), QueryConfig(text=categories[k], views="0", source="hcam"))
+    assert json.loads((tmp_path / "hcam" / "query.json").read_text())["source"] == "hcam" and hcam.rows[0]["level"] in "sml"
+
+
+@pytest.mark.slow
+def test_cli_stage2_stage3_and_field_query_end_to_end(scene: Path, tmp_path: Path) -> None:
+    """The shell pipeline on the tiny scene: train --stage 2, --stage 3, then the field's heatmaps; a rerun is up to date."""
+    import json
+    import subprocess
+    import sys
+
+    data = tmp_path / "cli"
+    shutil.copytree(scene, data, ignore=shutil.ignore_patterns("stage2*", "stage3*"))
+
+    def run(*args: str) -> dict:
+        r = subprocess.run([sys.executable, "-m", "langsurf.cli.main", *args, "--json", "-q"], capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    s2 = run("train", str(data), "--stage", "2", "--iterations", "40")
+    assert s2["iterations"] == 40 and (data / "stage2.ply").is_file()
+    assert run("train", str(data), "--stage", "2", "--iterations", "40")["up_to_date"]
+    run("train", str(data), "--stage", "3", "--iterations", "30")
+    assert ply_format.read(data / "stage3.ply").features["ins"].shape[1] == 3
+    q = run("query", str(data), "--text", "red", "--heatmaps", str(tmp_path / "heat"), "--views", "all")
+    assert json.loads((tmp_path / "heat" / "query.json").read_text())["from"] == str(data / "stage3.ply") and q["views"] == 8

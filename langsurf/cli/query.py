@@ -24,6 +24,7 @@ def query(
     threshold: Annotated[float, typer.Option("--threshold", help="Mask threshold on the min-max normalised relevancy.")] = _D.threshold,
     scene: SceneOpt = None,
     hcam: Annotated[Optional[Path], typer.Option("--hcam", help=f"hcam.h5 with the segment features (default DATA/{scene_folder.HCAM}).")] = None,
+    source: Annotated[str, typer.Option("--source", help="auto: the language field of the newest stage3.ply/stage2.ply rendered at the views when one exists, else hcam.h5; field; hcam: hcam.h5's segment features (before 3D training).")] = _D.source,
     force: Annotated[bool, typer.Option("--force", help="Write into a --heatmaps folder that holds other files.")] = False,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
@@ -31,7 +32,7 @@ def query(
     """Relevancy of a text to every s/m/l segment of hcam.h5 (LERF/LangSplat), per view: a heatmap, the mask of
     the answer and an overlay on the photo. Works before any 3D training; the 3D answer (--out) needs stage 2."""
     paths = QueryPaths(scene=scene or data / scene_folder.SCENE, hcam=hcam or data / scene_folder.HCAM, heatmaps=heatmaps, out_ply=out)
-    config = QueryConfig(text=text, views=views, level=level.value, threshold=threshold, force=force)
+    config = QueryConfig(text=text, views=views, level=level.value, threshold=threshold, force=force, source=source)
     with progress_display(quiet) as progress:
         result = run_query(paths, config, progress)
     if not as_json:

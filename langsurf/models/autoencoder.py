@@ -122,6 +122,16 @@ def encode(model: LangAutoencoder, features: np.ndarray, batch: int = 65536) -> 
 
 
 @torch.no_grad()
+def decode(model: LangAutoencoder, latents: np.ndarray, batch: int = 65536) -> np.ndarray:
+    """[..., 3] latents -> [..., D] float32 L2-normalised features (eval mode)."""
+    model.eval()
+    flat = np.ascontiguousarray(latents, dtype=np.float32).reshape(-1, latents.shape[-1])
+    out = [model.decode(torch.from_numpy(flat[i : i + batch])) for i in range(0, len(flat), batch)]
+    feats = torch.cat(out).numpy() if out else np.zeros((0, model.dim), np.float32)
+    return feats.reshape(*latents.shape[:-1], -1)
+
+
+@torch.no_grad()
 def reconstruction_cosine(model: LangAutoencoder, features: np.ndarray) -> np.ndarray:
     """[N] cosine similarity of each feature to its reconstruction."""
     model.eval()

@@ -11,6 +11,11 @@ Per view, in the output folder, at the size of hcam.h5's maps (the photo downsca
 the answer), `<view>_overlay.png` (the answer tinted with its heatmap over the photo, the rest dimmed);
 `query.csv` and `query.json`: view, split, level, max relevancy and mask area per view.
 
+Source of the relevancy (`source`): "field" renders the language field of the newest of stage3.ply / stage2.ply
+at each view (the paper's 2D protocol, at the training views' size) and decodes every pixel's latent per level with
+autoencoder.h5; "hcam" paints hcam.h5's per-segment features (works before any 3D training); "auto" takes the
+field when a stage-2/3 PLY is present, else hcam.h5.
+
 The 3D answer (a point cloud of the selected Gaussians) needs Gaussians with language features from
 `langsurf train --stage 2`, which this version does not have yet.
 """
@@ -27,16 +32,23 @@ from typing import Any
 
 import cv2
 import numpy as np
+import torch
 
 from langsurf import scene_folder
 from langsurf.errors import LangsurfError, listing
+from langsurf.formats import autoencoder as ae_format
+from langsurf.formats import gaussians as ply_format
+from langsurf.formats import scene as scene_format
 from langsurf.formats.common import atomic_path, file_digest, provenance
+from langsurf.models import autoencoder
 from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder
 from langsurf.progress import Progress, no_progress
+from langsurf.training.common import data_to_gaussians, render_view
 
 EVAL_SPLIT = scene_folder.DEFAULT_EVAL_SPLIT  # test views: those `langsurf train` holds out by default (every 8th)
+SOURCES = ("auto", "field", "hcam")
 PNG_SUFFIXES = ("_heatmap.png", "_mask.png", "_overlay.png")
 SUMMARY_FILES = ("query.csv", "query.json")
 COLUMNS = ["view", "split", "level", "max_relevancy", "mask_area", "mask_pixels"]
@@ -48,6 +60,8 @@ class QueryPaths:
     hcam: Path
     heatmaps: Path  # output folder of the PNGs and query.csv / query.json
     out_ply: Path | None = None  # the 3D answer; not available before stage 2
+    gaussians: Path | None = None  # the field's PLY (default: the newest of DATA/stage3.ply, stage2.ply)
+    autoencoder: Path | None = None  # the field's decoder (default DATA/autoencoder.h5)
 
 
 @dataclass
@@ -58,6 +72,7 @@ class QueryConfig:
     threshold: float = rel.THRESHOLD  # on the min-max normalised smoothed relevancy
     smooth_size: int = rel.SMOOTH_SIZE  # box filter side in map pixels
     force: bool = False  # write into a folder that holds other files
+    source: str = "auto"  # auto | field | hcam (module docstring)
 
 
 @dataclass
@@ -96,38 +111,35 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         raise LangsurfError(f"--level {config.level!r}: must be auto, {', '.join(LEVELS)}")
     if not 0.0 < config.threshold < 1.0:
         raise LangsurfError(f"--threshold {config.threshold}: must be between 0 and 1 (of the normalised relevancy)")
-    scene_folder.require(paths.hcam, f"`langsurf extract-hcam {data}`")
+    if config.source not in SOURCES:
+        raise LangsurfError(f"--source {config.source!r}: must be one of {', '.join(SOURCES)}")
     scene = scene_folder.read_scene(paths.scene)
     selected = scene_folder.select_views(scene.images, [], config.views, EVAL_SPLIT)
     if not selected:
         raise LangsurfError(f"--views {config.views!r}: selects no view of {paths.scene} (use --views all)")
-    hcam, _ = scene_folder.read_hcam(scene, paths.scene, paths.hcam, maps={img.name for _, img in selected})
+    ply = paths.gaussians or next((p for p in (data / scene_folder.stage_ply(n) for n in (3, 2)) if p.is_file()), None)
+    use_field = config.source == "field" or (config.source == "auto" and ply is not None)
+    source = _Field(paths, scene, ply, selected) if use_field else _Segments(paths, scene, selected)
     try:
-        encoder = make_encoder(hcam.encoder)
+        encoder = make_encoder(source.encoder)
     except LangsurfError as e:
-        raise LangsurfError(f"{paths.hcam} was made with the encoder {hcam.encoder!r}, which cannot be loaded here: {e}") from e
-    if encoder.dim != hcam.dim:
-        raise LangsurfError(f"{paths.hcam}: features have {hcam.dim} dimensions but the encoder {hcam.encoder!r} now gives {encoder.dim}; rerun `langsurf extract-hcam --force`")
+        raise LangsurfError(f"{source.path} was made with the encoder {source.encoder!r}, which cannot be loaded here: {e}") from e
+    if encoder.dim != source.dim:
+        raise LangsurfError(f"{source.path}: features have {source.dim} dimensions but the encoder {source.encoder!r} now gives {encoder.dim}; rerun `langsurf extract-hcam --force`")
     query = encoder.encode_text(config.text)  # [D]; raises for text the encoder cannot embed
     negatives = rel.negative_embeddings(encoder)  # [4, D]
     own_folder = _check_folder(paths.heatmaps, config.force)
 
-    index = {img.name: i for i, img in enumerate(scene.images)}
-    max_image_size = int(hcam.options.get("max_image_size", 0))
-    first = hcam.image(selected[0][1].name)
-    result = QueryResult(paths.heatmaps, config.text, hcam.encoder, first.width, first.height)
+    result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0)
     written: list[str] = []
     for k, (split, view) in enumerate(selected):
-        img = hcam.image(view.name)
-        maps = rel.level_maps(img.seg, img.features, query, negatives)  # level -> [H, W]
+        maps, photo_rgb = source.maps(view.name, query, negatives)  # level -> [H, W]; [H, W, 3] in [0, 1]
         level, heat = rel.best_level(maps if config.level == "auto" else {config.level: maps[config.level]}, config.smooth_size)
         mask = heat > config.threshold  # [H, W] bool
-        photo = scene_folder.read_image(scene.image_path(data, index[view.name]), max_image_size)
-        if photo.shape[:2] != heat.shape:
-            photo = cv2.resize(photo, heat.shape[::-1], interpolation=cv2.INTER_AREA)
+        if k == 0:
+            result.height, result.width = heat.shape
         stem = scene_folder.flat_name(view.name)
         heat_rgb = scene_folder.turbo(heat)
-        photo_rgb = photo / 255.0
         overlay = np.where(mask[..., None], 0.4 * photo_rgb + 0.6 * heat_rgb, 0.45 * photo_rgb)
         for suffix, rgb in zip(PNG_SUFFIXES, (heat_rgb, np.repeat(mask[..., None], 3, axis=2).astype(np.float64), overlay)):
             scene_folder.write_png(paths.heatmaps / f"{stem}{suffix}", rgb)
@@ -144,9 +156,9 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         writer.writerows(result.rows)
     options = {"text": config.text, "views": config.views, "level": config.level, "threshold": config.threshold, "smooth_size": config.smooth_size}
     summary = {
-        "text": config.text, "encoder": hcam.encoder, "hcam": str(paths.hcam), "scene": str(paths.scene),
+        "text": config.text, "encoder": source.encoder, "source": "field" if use_field else "hcam", "from": str(source.path), "scene": str(paths.scene),
         "size": [result.width, result.height], "views": result.rows, "files": sorted(written),
-        "provenance": provenance({"hcam": file_digest(paths.hcam)}, options),
+        "provenance": provenance(source.inputs, options),
     }
     with atomic_path(paths.heatmaps / "query.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=1))
@@ -157,6 +169,60 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
                 p.unlink()
     result.seconds = time.perf_counter() - start
     return result
+
+
+class _Segments:
+    """Relevancy from hcam.h5: each segment's feature painted into its level's map, at hcam.h5's map size."""
+
+    def __init__(self, paths: QueryPaths, scene: scene_format.Scene, selected: list) -> None:
+        data = paths.scene.parent
+        scene_folder.require(paths.hcam, f"`langsurf extract-hcam {data}`")
+        self.hcam, _ = scene_folder.read_hcam(scene, paths.scene, paths.hcam, maps={img.name for _, img in selected})
+        self.path, self.encoder, self.dim = paths.hcam, self.hcam.encoder, self.hcam.dim
+        self.inputs = {"hcam": file_digest(paths.hcam)}
+        self.scene, self.data = scene, data
+        self.index = {img.name: i for i, img in enumerate(scene.images)}
+
+    def maps(self, name: str, query: np.ndarray, negatives: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        img = self.hcam.image(name)
+        maps = rel.level_maps(img.seg, img.features, query, negatives)
+        photo = scene_folder.read_image(self.scene.image_path(self.data, self.index[name]), int(self.hcam.options.get("max_image_size", 0)))
+        if photo.shape[:2] != (img.height, img.width):
+            photo = cv2.resize(photo, (img.width, img.height), interpolation=cv2.INTER_AREA)
+        return maps, photo / 255.0
+
+
+class _Field:
+    """Relevancy from the language field: the PLY's latents rendered at the view (training size), decoded per level."""
+
+    def __init__(self, paths: QueryPaths, scene: scene_format.Scene, ply: Path | None, selected: list) -> None:
+        data = paths.scene.parent
+        if ply is None:
+            raise LangsurfError(f"--source field: no stage2.ply or stage3.ply in {data}; run `langsurf train {data} --stage 2` first")
+        gdata = ply_format.read(scene_folder.require(ply, f"`langsurf train {data} --stage 2`"))
+        if gdata.features.get("lang", np.zeros((0, 0))).shape[1:] != (9,):
+            raise LangsurfError(f"{ply}: has no language latents (lang_s_*, lang_m_*, lang_l_*); run `langsurf train {data} --stage 2`")
+        ae_path = scene_folder.require(paths.autoencoder or data / scene_folder.AUTOENCODER, f"`langsurf fit-autoencoder {data}`")
+        made_by = gdata.provenance.get("autoencoder")
+        if made_by is not None and made_by != file_digest(ae_path):
+            raise LangsurfError(f"{ply}: its latents were trained against another autoencoder than {ae_path}; rerun `langsurf train --stage 2 --force`")
+        self.ae = ae_format.read(ae_path)
+        self.path, self.encoder, self.dim = ply, gdata.provenance.get("encoder", self.ae.encoder), self.ae.model.dim
+        self.inputs = {"gaussians": file_digest(ply), "autoencoder": file_digest(ae_path)}
+        self.g = data_to_gaussians(gdata)
+        views, _ = scene_folder.load_views(paths.scene, scene, scene_folder.scene_downscale(scene, None))
+        self.views = {v.name: v for v in views}
+
+    def maps(self, name: str, query: np.ndarray, negatives: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        view = self.views[name]
+        with torch.no_grad():
+            out = render_view(self.g, view.camera, self.g.sh_degree, torch.zeros(3), "auto", channels=self.g.params["lang"])
+        lang = out.channels.numpy()  # [H, W, 9]
+        maps = {
+            level: rel.relevancy(autoencoder.decode(self.ae.model, lang[..., 3 * i : 3 * i + 3]), query, negatives)
+            for i, level in enumerate(LEVELS)
+        }
+        return maps, view.image.numpy().astype(np.float64)
 
 
 def _is_query_output(name: str) -> bool:
