@@ -1,0 +1,333 @@
+"""The paper's ablation table on synthetic scenes: full / no-geo / no-sg / no-s3d / baseline-langsplat / no-HCAM.
+
+Per seed: `langsurf synth` (24 views, 320x240, six objects, one colour used twice), the true poses imported,
+`extract-hcam` (HCAM pooling, and LangSplat's crop pooling in a copy of the folder for "no-hcam"),
+`fit-autoencoder`, `train --stage 1` (shared by every variant), then `train --stage 2` once per variant
+(stage2_<variant>.ply) and `train --stage 3` after the full one. Each variant is scored by
+- 3D: per category, the Gaussians its colour query selects (relevancy of the decoded latents, the level with
+  the highest maximum, threshold below) against the ground-truth labelled surface points (gt/points.ply):
+  precision and recall within tau (0.05 world units), F-score, and the floater share (selected Gaussians
+  farther than tau from that category's surface = 1 - precision); the mean over categories;
+- 2D: the rendered field (latents rendered at the labelled views, decoded per pixel) with LangSplat's protocol
+  (smooth, best level, min-max normalise, 0.4) against the ground-truth category masks: mIoU and LERF
+  localisation accuracy;
+- geometry: on the test views, the median angle between the rendered normal (shortest axis, blended) and the
+  true one, and the median absolute error of the unbiased depth against the true depth (where both exist);
+- instances (stage 3): for the same-colour pair, the distance between the two objects' mean instance feature
+  (Gaussians within tau of each object's points) against D_min, and the instance IoU of a 2-means clustering of
+  the query's selected Gaussians by instance feature against the objects' points.
+
+    PYTHONPATH=. .venv/bin/python bench/ablation.py [--seeds 1 2 3] [--work DIR] [--stage2-iterations N]
+        [--stage1-iterations N] [--variants full no-geo ...] [--json]
+
+The machine is shared; times are wall seconds of this run (say so when quoting them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from langsurf.formats import autoencoder as ae_format
+from langsurf.formats import gaussians as ply_format
+from langsurf.models import relevancy as rel
+from langsurf.models.base import LEVELS
+from langsurf.models.registry import make_encoder
+from langsurf.splat import geometry
+from langsurf.synth import rle_decode
+from langsurf.training.common import data_to_gaussians, render_view
+from langsurf.training.loop import TrainPaths, run_stage
+from langsurf.training.stage2 import Stage2, Stage2Config
+from langsurf.training.stage3 import Stage3, Stage3Config
+from langsurf.scene_folder import load_views, read_scene, split_views
+
+TAU = 0.05  # world units (metres in the synthetic scenes)
+VARIANTS = {
+    "full": {},
+    "no-geo": {"geometry": False},
+    "no-sg": {"grouping": False},
+    "no-s3d": {"spatial": False},
+    "baseline-langsplat": {"baseline": "langsplat"},
+    "no-hcam": {},  # the full recipe on LangSplat's crop-pooled features
+}
+
+
+def progress(name: str, done: int, total: int, **metrics) -> None:
+    """A plain line every tenth of a run, so a long bench shows where it is."""
+    if done % max(1, total // 10) == 0:
+        print(f"  {name} {done}/{total} " + " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, float)), file=sys.stderr, flush=True)
+
+
+def cli(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "langsurf.cli.main", *args, "-q"], check=True)
+
+
+def prepare(seed: int, work: Path, views: int, stage1_iterations: int | None) -> Path:
+    data = work / f"seed{seed}"
+    if not (data / "stage1.ply").is_file():
+        cli("synth", str(data), "--seed", str(seed), "--views", str(views), "--force")
+        cli("colmap", str(data))
+        cli("extract-hcam", str(data))
+        cli("fit-autoencoder", str(data))
+        cli("train", str(data), "--stage", "1", *(["--iterations", str(stage1_iterations)] if stage1_iterations else []))
+    return data
+
+
+def prepare_crop(data: Path) -> Path:
+    """A copy of the scene folder (photos linked) whose hcam.h5 pools LangSplat-style crops."""
+    crop = data.parent / (data.name + "_crop")
+    if not (crop / "autoencoder.h5").is_file():
+        crop.mkdir(exist_ok=True)
+        for name in ("images", "gt"):
+            if not (crop / name).exists():
+                (crop / name).symlink_to(data / name)
+        for name in ("scene.h5", "stage1.ply"):
+            shutil.copy2(data / name, crop / name)
+        cli("extract-hcam", str(crop), "--pooling", "crop")
+        cli("fit-autoencoder", str(crop))
+    return crop
+
+
+def train_stage2(data: Path, variant: str, iterations: int | None) -> tuple[Path, dict]:
+    out = data / f"stage2_{variant}.ply"
+    cfg = Stage2Config(iterations=iterations, **VARIANTS[variant])
+    r = run_stage(Stage2(cfg), TrainPaths(data / "scene.h5", out, previous=data / "stage1.ply"), progress)
+    return out, {"seconds": r.seconds, "cpu_seconds": r.cpu_seconds, "iterations": r.iterations, "gaussians": r.gaussians,
+                 "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}, "up_to_date": r.up_to_date}
+
+
+def train_stage3(data: Path, stage2: Path, iterations: int | None) -> tuple[Path, dict]:
+    out = data / "stage3_full.ply"
+    r = run_stage(Stage3(Stage3Config(iterations=iterations)), TrainPaths(data / "scene.h5", out, previous=stage2), progress)
+    return out, {"seconds": r.seconds, "iterations": r.iterations, "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}}
+
+
+# ---------------------------------------------------------------- evaluation
+
+
+def read_points(path: Path) -> np.ndarray:
+    """The structured vertices of synth's gt/points.ply (binary little-endian, scalar properties)."""
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "short": "<i2", "uint": "<u4"}
+    with open(path, "rb") as f:
+        fields, count = [], 0
+        while (line := f.readline().decode("ascii").strip()) != "end_header":
+            if line.startswith("element vertex"):
+                count = int(line.split()[2])
+            elif line.startswith("property"):
+                _, kind, name = line.split()
+                fields.append((name, types[kind]))
+        return np.frombuffer(f.read(), dtype=np.dtype(fields), count=count)
+
+
+def f_score(selected: np.ndarray, truth: np.ndarray, tau: float = TAU) -> dict[str, float]:
+    """Precision (selected [S, 3] within tau of a truth point [T, 3]), recall (truth within tau of a selected
+    point), F-score and floater share (1 - precision)."""
+    if len(selected) == 0 or len(truth) == 0:
+        return {"f": 0.0, "precision": 0.0, "recall": 0.0, "floaters": 0.0, "selected": int(len(selected))}
+    p = float((cKDTree(truth).query(selected)[0] <= tau).mean())
+    r = float((cKDTree(selected).query(truth)[0] <= tau).mean())
+    return {"f": 0.0 if p + r == 0 else 2 * p * r / (p + r), "precision": p, "recall": r, "floaters": 1.0 - p, "selected": int(len(selected))}
+
+
+def decode_levels(ae, lang: np.ndarray) -> dict[str, np.ndarray]:  # [..., 9] -> level -> [..., D]
+    with torch.no_grad():
+        flat = torch.from_numpy(np.ascontiguousarray(lang.reshape(-1, 9), dtype=np.float32))
+        return {lv: ae.model.decode(flat[:, 3 * i : 3 * i + 3]).numpy().reshape(*lang.shape[:-1], -1) for i, lv in enumerate(LEVELS)}
+
+
+def select_gaussians(features: dict[str, np.ndarray], opacities: np.ndarray, query: np.ndarray, negatives: np.ndarray,
+                     threshold: float) -> tuple[np.ndarray, str, np.ndarray]:
+    """(selected mask [N], level, relevancy [N]): the level whose (opaque) Gaussians reach the highest relevancy,
+    and its Gaussians above `threshold`."""
+    opaque = opacities > 0.1
+    r = {lv: rel.relevancy(f, query, negatives) for lv, f in features.items()}
+    level = max(r, key=lambda lv: float(np.percentile(r[lv][opaque], 99.9)) if opaque.any() else 0.0)
+    return (r[level] > threshold) & opaque, level, r[level]
+
+
+def evaluate_3d(ply: Path, data: Path, ae, encoder, threshold: float) -> dict:
+    scene = json.loads((data / "gt" / "scene.json").read_text())
+    pts = read_points(data / "gt" / "points.ply")
+    g = ply_format.read(ply)
+    feats = decode_levels(ae, g.features["lang"])
+    opac = 1 / (1 + np.exp(-g.opacity_logits))
+    negatives = rel.negative_embeddings(encoder)
+    rows = {}
+    for k, cat in enumerate(scene["categories"]):
+        sel, level, _ = select_gaussians(feats, opac, encoder.encode_text(cat), negatives, threshold)
+        truth = np.stack([pts["x"], pts["y"], pts["z"]], 1)[pts["label"] == k]
+        rows[cat] = {**f_score(g.means[sel], truth), "level": level}
+    mean = {key: float(np.mean([r[key] for r in rows.values()])) for key in ("f", "precision", "recall", "floaters")}
+    return {"per_category": rows, **mean}
+
+
+def _labelled(data: Path):
+    scene = read_scene(data / "scene.h5")
+    views, _ = load_views(data / "scene.h5", scene, 1)
+    meta = json.loads((data / "gt" / "scene.json").read_text())
+    labelled = {v["name"] for v in meta["views"] if v["labelled"]}
+    return [v for v in views if v.name in labelled], views, scene, meta
+
+
+def evaluate_2d(ply: Path, data: Path, ae, encoder) -> dict:
+    views, _, _, meta = _labelled(data)
+    g = data_to_gaussians(ply_format.read(ply))
+    negatives = rel.negative_embeddings(encoder)
+    ious, hits = [], []
+    for v in views:
+        labels = json.loads((data / "gt" / "labels" / (Path(v.name).stem + ".json")).read_text())
+        with torch.no_grad():
+            out = render_view(g, v.camera, g.sh_degree, torch.zeros(3), "auto", channels=g.params["lang"])
+        feats = decode_levels(ae, out.channels.numpy())
+        for k, cat in enumerate(meta["categories"]):
+            objs = [o for o in labels["objects"] if o["category_id"] == k]
+            if not objs:
+                continue
+            gt = np.zeros((v.camera.height, v.camera.width), bool)
+            for o in objs:
+                gt |= rle_decode(o["rle"]).astype(bool)
+            maps = {lv: rel.relevancy(f, encoder.encode_text(cat), negatives) for lv, f in feats.items()}
+            mask, level = rel.predict_mask(maps, rel.SMOOTH_SIZE)
+            ious.append(rel.iou(mask, gt))
+            hits.append(rel.localisation_hit(maps[level], np.array([o["bbox"] for o in objs])))
+    return {"miou": float(np.mean(ious)), "loc_acc": float(np.mean(hits)), "prompts": len(ious)}
+
+
+def evaluate_geometry(ply: Path, data: Path) -> dict:
+    scene = read_scene(data / "scene.h5")
+    views, _ = load_views(data / "scene.h5", scene, 1)
+    _, test = split_views(views, "every8")
+    g = data_to_gaussians(ply_format.read(ply))
+    angles, errors = [], []
+    for v in test:
+        stem = Path(v.name).stem
+        gt_depth = np.load(data / "gt" / "depth" / f"{stem}.npy")
+        gt_normal = np.load(data / "gt" / "normal" / f"{stem}.npy")
+        with torch.no_grad():
+            out = render_view(g, v.camera, g.sh_degree, torch.zeros(3), "auto")
+            depth = geometry.unbiased_depth(out.normal, out.plane_distance, geometry.pixel_rays(v.camera.K, v.camera.height, v.camera.width))
+        ok = (gt_depth > 0) & (out.alpha.numpy() > 0.5) & (depth.numpy() > 0)
+        angles.append(geometry.normal_angle_deg(out.normal, torch.from_numpy(gt_normal)).numpy()[ok])
+        errors.append(np.abs(depth.numpy() - gt_depth)[ok])
+    return {"normal_deg": float(np.median(np.concatenate(angles))), "depth_err": float(np.median(np.concatenate(errors)))}
+
+
+def evaluate_instances(ply3: Path, data: Path, ae, encoder, threshold: float, dmin: float) -> list[dict]:
+    meta = json.loads((data / "gt" / "scene.json").read_text())
+    pts = read_points(data / "gt" / "points.ply")
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)
+    g = ply_format.read(ply3)
+    ins = g.features["ins"]
+    feats = decode_levels(ae, g.features["lang"])
+    opac = 1 / (1 + np.exp(-g.opacity_logits))
+    negatives = rel.negative_embeddings(encoder)
+    rows = []
+    for k, cat in enumerate(meta["categories"]):
+        objects = [o["id"] for o in meta["instances"] if o["category_id"] == k]
+        if len(objects) != 2:
+            continue
+        owner = _nearest_instance(g.means, xyz, pts["instance"], objects)
+        means = [ins[owner == o].mean(0) for o in objects]
+        sel, _, _ = select_gaussians(feats, opac, encoder.encode_text(cat), negatives, threshold)
+        labels = _two_means(ins[sel])
+        ious = []
+        for o in objects:  # best matching cluster for each object, over the selected Gaussians
+            truth = owner[sel] == o
+            ious.append(max(_iou(labels == c, truth) for c in (0, 1)))
+        rows.append({"category": cat, "feature_distance": float(np.linalg.norm(means[0] - means[1])), "dmin": dmin,
+                     "instance_iou": ious, "selected": int(sel.sum())})
+    return rows
+
+
+def _nearest_instance(means: np.ndarray, xyz: np.ndarray, instance: np.ndarray, objects: list[int]) -> np.ndarray:
+    """[N] the object (of `objects`) whose surface points lie within TAU of each Gaussian, else -1."""
+    d, i = cKDTree(xyz).query(means)
+    owner = np.where(d <= TAU, instance[i], -1)
+    return np.where(np.isin(owner, objects), owner, -1)
+
+
+def _two_means(x: np.ndarray, iterations: int = 20) -> np.ndarray:
+    if len(x) < 2:
+        return np.zeros(len(x), int)
+    c = x[[0, int(np.argmax(np.linalg.norm(x - x[0], axis=1)))]]
+    for _ in range(iterations):
+        labels = np.argmin(np.linalg.norm(x[:, None] - c[None], axis=2), axis=1)
+        c = np.stack([x[labels == j].mean(0) if (labels == j).any() else c[j] for j in (0, 1)])
+    return labels
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = (a | b).sum()
+    return 1.0 if union == 0 else float((a & b).sum() / union)
+
+
+def run_seed(seed: int, args: argparse.Namespace) -> dict:
+    data = prepare(seed, args.work, args.views, args.stage1_iterations)
+    ae = ae_format.read(data / "autoencoder.h5")
+    encoder = make_encoder("palette")
+    result: dict = {"seed": seed, "stage1": evaluate_geometry(data / "stage1.ply", data), "variants": {}}
+    for variant in args.variants:
+        where = prepare_crop(data) if variant == "no-hcam" else data
+        ply, timing = train_stage2(where, variant, args.stage2_iterations)
+        v_ae = ae if variant != "no-hcam" else ae_format.read(where / "autoencoder.h5")
+        row = {"train": timing, "3d": evaluate_3d(ply, data, v_ae, encoder, args.threshold), "2d": evaluate_2d(ply, data, v_ae, encoder)}
+        if variant in ("full", "no-geo"):
+            row["geometry"] = evaluate_geometry(ply, data)
+        if variant == "full" and not args.no_stage3:
+            ply3, t3 = train_stage3(data, ply, args.stage3_iterations)
+            row["stage3"] = {"train": t3, "instances": evaluate_instances(ply3, data, ae, encoder, args.threshold, Stage3Config.dmin)}
+        result["variants"][variant] = row
+        print(json.dumps({"seed": seed, "variant": variant, **{k: row[k] for k in row if k != "train"}}, default=float), flush=True)
+    return result
+
+
+def print_table(results: list[dict]) -> None:
+    print(f"\n{'seed':>4} {'variant':<20} {'F3D':>6} {'prec':>6} {'rec':>6} {'float':>6} {'mIoU':>6} {'loc':>6} {'s2 s':>7}")
+    for r in results:
+        for name, row in r["variants"].items():
+            d3, d2 = row["3d"], row["2d"]
+            print(f"{r['seed']:>4} {name:<20} {d3['f']:6.3f} {d3['precision']:6.3f} {d3['recall']:6.3f} {d3['floaters']:6.3f} "
+                  f"{d2['miou']:6.3f} {d2['loc_acc']:6.3f} {row['train']['seconds']:7.1f}")
+    print(f"\n{'seed':>4} {'model':<20} {'normal deg':>10} {'depth err':>10}")
+    for r in results:
+        print(f"{r['seed']:>4} {'stage 1':<20} {r['stage1']['normal_deg']:10.2f} {r['stage1']['depth_err']:10.4f}")
+        for name in ("full", "no-geo"):
+            if name in r["variants"]:
+                g = r["variants"][name]["geometry"]
+                print(f"{r['seed']:>4} {'stage 2 ' + name:<20} {g['normal_deg']:10.2f} {g['depth_err']:10.4f}")
+    for r in results:
+        for inst in r["variants"].get("full", {}).get("stage3", {}).get("instances", []):
+            print(f"seed {r['seed']} {inst['category']}: instance feature distance {inst['feature_distance']:.3f} "
+                  f"(D_min {inst['dmin']}), instance IoU {', '.join(f'{x:.3f}' for x in inst['instance_iou'])}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--work", type=Path, default=Path("bench_ablation"))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--stage1-iterations", type=int, default=None)
+    ap.add_argument("--stage2-iterations", type=int, default=None)
+    ap.add_argument("--stage3-iterations", type=int, default=None)
+    ap.add_argument("--no-stage3", action="store_true")
+    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    results = [run_seed(seed, args) for seed in args.seeds]
+    print_table(results)
+    if args.json:
+        print(json.dumps(results, default=float))
+
+
+if __name__ == "__main__":
+    main()
