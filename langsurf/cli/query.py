@@ -43,6 +43,7 @@ def query(
     threshold: ThresholdOpt = None,
     scene: SceneOpt = None,
     hcam: Annotated[Optional[Path], typer.Option("--hcam", help=f"hcam.h5 with the segment features (default DATA/{scene_folder.HCAM}).")] = None,
+    source: Annotated[str, typer.Option("--source", help="auto: the language field of the newest stage3.ply/stage2.ply rendered at the views when one exists, else hcam.h5; field; hcam: hcam.h5's segment features (before 3D training).")] = _D.source,
     force: Annotated[bool, typer.Option("--force", help="Write into a --heatmaps folder that holds other files.")] = False,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
@@ -53,7 +54,8 @@ def query(
         _query_3d(data, text, out, heatmap, instance, ply, autoencoder, exact, level, threshold, quiet, as_json)
         return
     paths = QueryPaths(scene=scene or data / scene_folder.SCENE, hcam=hcam or data / scene_folder.HCAM, heatmaps=heatmaps)
-    config = QueryConfig(text=text, views=views, level=level.value, threshold=_D.threshold if threshold is None else threshold, force=force)
+    config = QueryConfig(text=text, views=views, level=level.value, threshold=_D.threshold if threshold is None else threshold, force=force,
+                         source=source)
     with progress_display(quiet) as progress:
         result = run_query(paths, config, progress)
     if not as_json:

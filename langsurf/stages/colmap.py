@@ -34,7 +34,6 @@ from pathlib import Path
 from types import ModuleType
 
 import h5py
-import numpy as np
 import pycolmap
 
 from langsurf import scene_folder

@@ -104,6 +104,7 @@ class Stage1:
         self.config = config
         self.densify: DensifyStrategy | None = None
         self.init: ply_format.GaussianData | None = None  # the --init PLY
+        self.last_terms: dict[str, float] = {}
 
     def setup(self, paths: TrainPaths) -> Setup:
         scene = scene_folder.read_scene(paths.scene)
@@ -159,7 +160,7 @@ class Stage1:
         return render_view(g, view.camera, self.sh_degree(iteration), self.background, self.config.backend)
 
     def loss(self, g: Gaussians, view: View, out: RenderOutput, iteration: int) -> Tensor:
-        loss, _ = losses.photometric_loss(out.color, view.image, g.scales, self.scene.scale, self.loss_config)
+        loss, self.last_terms = losses.photometric_loss(out.color, view.image, g.scales, self.scene.scale, self.loss_config)
         return loss
 
 
