@@ -4,7 +4,7 @@ import sys
 from pathlib import Path
 
 from langsurf.formats import scene as scene_format
-from tests.test_scene_format import make_scene
+from tests.helpers import make_scene
 
 
 def langsurf(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -59,7 +59,7 @@ def test_info_on_gaussians_and_checkpoint(tmp_path: Path) -> None:
     import torch
 
     from langsurf.formats import checkpoint, gaussians
-    from tests.test_gaussians_ply import _data
+    from tests.helpers import _data
 
     data = _data(n=5, degree=3, features=("lang",))
     data.provenance = {"key": "k1", "options": {"iterations": 30}}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_colmap_cli import langsurf
+from tests.helpers import langsurf
 
 COMMANDS = ["synth", "colmap", "extract-hcam", "fit-autoencoder", "train", "render", "query", "info", "models"]
 

@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import cv2
@@ -10,20 +9,11 @@ import h5py
 import numpy as np
 import pytest
 
-from langsurf.cli.main import main
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
 from langsurf.stages.colmap import ColmapConfig, run_colmap
-from tests.test_import import make_transforms, write_images, write_strecha
-
-
-def langsurf(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
-    """Run the real entry point in-process (importing the CLI once keeps the tests fast)."""
-    monkeypatch.setattr(sys, "argv", ["langsurf", *args])
-    with pytest.raises(SystemExit) as exit_info:
-        main()
-    out = capsys.readouterr()
-    return int(exit_info.value.code or 0), out.out, out.err
+from tests.helpers import make_transforms, write_images, write_strecha
+from tests.helpers import langsurf
 
 
 def contents(folder: Path) -> set[str]:

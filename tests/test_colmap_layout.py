@@ -8,7 +8,7 @@ import numpy as np
 from langsurf.formats import scene as scene_format
 from langsurf.stages.colmap import ColmapConfig, run_colmap
 from tests.graphdeco_reader import assert_matches_scene
-from tests.test_import import write_images, write_strecha
+from tests.helpers import write_images, write_strecha
 
 
 def test_imported_poses_leave_a_graphdeco_model(tmp_path: Path) -> None:

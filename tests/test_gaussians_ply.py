@@ -6,6 +6,7 @@ import pytest
 from langsurf.errors import LangsurfError
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats.gaussians import GaussianData
+from tests.helpers import graphdeco_ply
 
 
 def _data(n: int = 7, degree: int = 3, features: tuple[str, ...] = (), seed: int = 0) -> GaussianData:
@@ -13,21 +14,6 @@ def _data(n: int = 7, degree: int = 3, features: tuple[str, ...] = (), seed: int
     k = (degree + 1) ** 2 - 1
     f = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
     return GaussianData(f(n, 3), f(n, 3), f(n, k, 3), f(n), f(n, 3), f(n, 4), {name: f(n, 3) for name in features}, {"stage": 1})
-
-
-def _graphdeco_ply(path: Path, data: GaussianData, dtype: str = "<f4", extra: list[str] = ()) -> None:
-    """Write a PLY the way graphdeco-inria's save_ply does (plyfile, channel-major f_rest), independently."""
-    n, k = len(data), data.sh_rest.shape[1]
-    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{i}" for i in range(3 * k)]
-    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3", *extra]
-    rest = data.sh_rest.transpose(0, 2, 1).reshape(n, -1)  # graphdeco: features_rest.transpose(1, 2).flatten
-    cols = [data.means, np.zeros((n, 3)), data.sh_dc, rest, data.opacity_logits[:, None], data.log_scales, data.quats]
-    cols += [np.full((n, 1), 5.0)] * len(extra)
-    table = np.concatenate([np.asarray(c).reshape(n, -1) for c in cols], axis=1)
-    ply_type = {"<f4": "float", ">f4": "float", "<f8": "double"}[dtype]
-    fmt = "binary_big_endian" if dtype.startswith(">") else "binary_little_endian"
-    header = f"ply\nformat {fmt} 1.0\nelement vertex {n}\n" + "".join(f"property {ply_type} {p}\n" for p in names) + "end_header\n"
-    path.write_bytes(header.encode() + table.astype(dtype).tobytes())
 
 
 @pytest.mark.parametrize("degree,features", [(3, ()), (0, ()), (1, ("lang", "ins"))])
@@ -47,7 +33,7 @@ def test_round_trip(tmp_path: Path, degree: int, features: tuple[str, ...]) -> N
 @pytest.mark.parametrize("dtype", ["<f4", ">f4", "<f8"])
 def test_reads_graphdeco_layout(tmp_path: Path, dtype: str) -> None:
     data = _data(degree=3)
-    _graphdeco_ply(tmp_path / "point_cloud.ply", data, dtype, extra=["filter_3D"])
+    graphdeco_ply(tmp_path / "point_cloud.ply", data, dtype, extra=["filter_3D"])
     back = ply_format.read(tmp_path / "point_cloud.ply")
     np.testing.assert_allclose(back.sh_rest, data.sh_rest, rtol=1e-6)  # same channel-major regrouping
     np.testing.assert_allclose(back.quats, data.quats, rtol=1e-6)

@@ -10,14 +10,9 @@ import pytest
 from langsurf.formats import scene as scene_format
 from langsurf.importers import strecha, transforms_json
 from langsurf.stages.colmap import ColmapConfig, run_colmap
+from tests.helpers import make_transforms, write_images, write_strecha
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
-
-
-def rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q *= np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -28,13 +23,6 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
-
-
-def write_images(folder: Path, names: list[str], width: int, height: int, seed: int = 0) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    for name in names:
-        cv2.imwrite(str(folder / name), rng.integers(0, 255, (height, width, 3), dtype=np.uint8))
 
 
 def test_colmap_text_model_round_trips_through_scene_h5(tmp_path: Path) -> None:
@@ -76,23 +64,6 @@ def test_colmap_text_model_round_trips_through_scene_h5(tmp_path: Path) -> None:
     assert not any(p.name.startswith(".langsurf") for p in tmp_path.iterdir())
 
 
-def make_transforms(folder: Path, rng: np.random.Generator, n: int, distortion: dict[str, float] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """A transforms.json with n frames of known world-to-camera (OpenCV) poses; returns those poses."""
-    poses, frames = [], []
-    for i in range(n):
-        R, t = rotation(rng), rng.normal(size=3)
-        c2w_cv = np.eye(4)
-        c2w_cv[:3, :3], c2w_cv[:3, 3] = R.T, -R.T @ t
-        c2w_gl = c2w_cv.copy()
-        c2w_gl[:3, 1:3] *= -1  # OpenCV camera axes (y down, z forward) -> OpenGL (y up, z backward)
-        frames.append({"file_path": f"images/f{i:02d}.png", "transform_matrix": c2w_gl.tolist()})
-        poses.append((R, t))
-    meta = {"fl_x": 60.0, "fl_y": 61.0, "cx": 33.0, "cy": 23.0, "w": 64, "h": 48, **(distortion or {}), "frames": frames}
-    (folder / "transforms.json").write_text(json.dumps(meta))
-    write_images(folder / "images", [f"f{i:02d}.png" for i in range(n)], 64, 48)
-    return poses
-
-
 def test_transforms_json_poses_after_axis_conversion(tmp_path: Path) -> None:
     poses = make_transforms(tmp_path, np.random.default_rng(2), 5)
     (tmp_path / "images" / "f03.png").unlink()  # a frame without its image is skipped and counted
@@ -127,19 +98,6 @@ def test_transforms_json_distortion_is_undistorted_with_opencv(tmp_path: Path) -
     found = np.array([(out * xx).sum(), (out * yy).sum()]) / out.sum()
     expected = (cam.K @ ray[0])[:2] / ray[0, 2]
     np.testing.assert_allclose(found, expected, atol=0.35)
-
-
-def write_strecha(folder: Path, rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    (folder / "gt_dense_cameras").mkdir(parents=True)
-    poses = []
-    for i in range(n):
-        R_c2w, C = rotation(rng), rng.normal(size=3) * 5
-        K = "100.5 0 31.25\n0 101.5 23.5\n0 0 1"
-        rows = "\n".join(" ".join(repr(float(v)) for v in r) for r in R_c2w)
-        (folder / "gt_dense_cameras" / f"{i:04d}.jpg.camera").write_text(f"{K}\n0 0 0\n{rows}\n{' '.join(map(repr, map(float, C)))}\n64 48\n")
-        poses.append((R_c2w.T, -R_c2w.T @ C))
-    write_images(folder / "images", [f"{i:04d}.jpg" for i in range(n)], 64, 48)
-    return poses
 
 
 def test_strecha_camera_files(tmp_path: Path) -> None:

@@ -9,42 +9,11 @@ import torch
 
 from langsurf.splat import kernels
 from langsurf.splat.rasterize import RenderCamera, RenderOutput, rasterize
+from tests.helpers import OUTPUTS, random_scene
 
 pytestmark = pytest.mark.skipif(not kernels.available("rasterize.cpp"), reason="the cpu rasterizer could not be built here")
 
-OUTPUTS = ("color", "channels", "alpha", "depth", "normal", "plane_distance")
 PARAMS = ("means", "quats", "scales", "opacities", "colors", "channels")
-
-
-def random_scene(n: int, seed: int, dtype: torch.dtype, sh_degree: int | None, channels: int, width=64, height=48):
-    """Gaussians in front of the camera plus the awkward ones: behind it, off-screen, huge, tiny, opacity 0 and ~1."""
-    g = torch.Generator().manual_seed(seed)
-    means = torch.randn(n, 3, generator=g, dtype=dtype) * torch.tensor([1.0, 0.8, 1.0], dtype=dtype)
-    means[:, 2] += 3.0
-    quats = torch.randn(n, 4, generator=g, dtype=dtype)
-    scales = torch.exp(torch.randn(n, 3, generator=g, dtype=dtype) * 0.7 - 2.5)
-    opacities = torch.rand(n, generator=g, dtype=dtype)
-    q = n // 10
-    means[:q, 2] = -means[:q, 2]  # behind the camera
-    means[q : 2 * q, 0] += 8.0  # off-screen to the right
-    scales[2 * q : 2 * q + 3] = 2.0  # huge: covers every tile
-    scales[2 * q + 3 : 3 * q] = 1e-4  # tiny: below a pixel, dilation dominates
-    opacities[3 * q : 3 * q + 3] = 0.0
-    opacities[3 * q + 3 : 4 * q] = 0.999
-    means[4 * q : 4 * q + 3, 2] = 0.005  # in front of the near plane
-    if sh_degree is None:
-        colors = torch.rand(n, 3, generator=g, dtype=dtype)
-    else:
-        colors = torch.randn(n, 16, 3, generator=g, dtype=dtype) * 0.3
-    extra = torch.randn(n, channels, generator=g, dtype=dtype) if channels else None
-    view = torch.eye(4, dtype=dtype)
-    # A slightly rotated and shifted camera so that no axis is special.
-    c, s = 0.96, 0.28
-    view[:3, :3] = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=dtype)
-    view[:3, 3] = torch.tensor([0.1, -0.2, 0.3], dtype=dtype)
-    K = torch.tensor([[70.0, 0.0, width / 2 + 1.3], [0.0, 72.0, height / 2 - 0.7], [0.0, 0.0, 1.0]], dtype=dtype)
-    params = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors, channels=extra)
-    return params, RenderCamera(view, K, width, height)
 
 
 def render(backend: str, params: dict, camera: RenderCamera, sh_degree, background=None):

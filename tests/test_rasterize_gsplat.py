@@ -7,7 +7,7 @@ import torch
 
 from langsurf.splat import _gsplat
 from langsurf.splat.rasterize import rasterize
-from tests.test_rasterize_cpu import OUTPUTS, random_scene
+from tests.helpers import OUTPUTS, random_scene
 
 pytestmark = pytest.mark.skipif(not _gsplat.available(), reason="needs CUDA and gsplat")
 

@@ -11,8 +11,8 @@ import pytest
 
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest
-from tests.test_colmap_cli import langsurf
-from tests.test_import import make_transforms
+from tests.helpers import langsurf
+from tests.helpers import make_transforms
 from tests.scenes import make_tiny_scene
 
 TRAIN = ["train", "--iterations", "2", "--backend", "torch", "--save-every", "0", "--quiet"]

@@ -5,29 +5,7 @@ import pytest
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
-from langsurf.formats.scene import Camera, PosedImage, Scene
-
-
-def _rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q *= np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
-
-
-def make_scene(n: int = 3, points: int = 10, seed: int = 0) -> Scene:
-    rng = np.random.default_rng(seed)
-    cams = [Camera("PINHOLE", 64, 48, 50.0, 51.0, 32.0, 24.0)]
-    images = [PosedImage(f"img_{i}.png", 0, _rotation(rng), rng.normal(size=3)) for i in range(n)]
-    center, scale = scene_format.normalization_from_cameras(images)
-    return Scene(
-        cams,
-        images,
-        rng.normal(size=(points, 3)),
-        rng.integers(0, 255, (points, 3)).astype(np.uint8),
-        rng.random(points).astype(np.float32),
-        center=center,
-        scale=scale,
-    )
+from tests.helpers import make_scene
 
 
 def test_round_trip(tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ from langsurf.formats import gaussians as ply_format
 from langsurf.formats.common import file_digest
 from langsurf.stages.train import TrainConfig, TrainPaths, run_train
 from tests.scenes import make_tiny_scene
-from tests.test_gaussians_ply import _graphdeco_ply
+from tests.helpers import graphdeco_ply
 
 CONFIG = TrainConfig(iterations=2, backend="torch", densify_until=0, opacity_reset_every=0, save_every=0, sh_degree=1)
 
@@ -23,7 +23,7 @@ CONFIG = TrainConfig(iterations=2, backend="torch", densify_until=0, opacity_res
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = make_tiny_scene(tmp_path_factory.mktemp("init"))
     truth = ply_format.read(root / "truth.ply")
-    _graphdeco_ply(root / "point_cloud.ply", truth)  # as graphdeco's save_ply writes it: no langsurf header comment
+    graphdeco_ply(root / "point_cloud.ply", truth)  # as graphdeco's save_ply writes it: no langsurf header comment
     return root
 
 
@@ -41,7 +41,7 @@ def test_init_continues_from_a_graphdeco_ply(scene: Path, tmp_path: Path) -> Non
     again = run_train(TrainPaths(scene / "scene.h5", tmp_path / "warm.ply", init=scene / "point_cloud.ply"), CONFIG)
     assert again.up_to_date
     moved = tmp_path / "moved.ply"
-    _graphdeco_ply(moved, dataclasses.replace(truth, means=truth.means + 0.01))
+    graphdeco_ply(moved, dataclasses.replace(truth, means=truth.means + 0.01))
     assert not run_train(TrainPaths(scene / "scene.h5", tmp_path / "warm.ply", init=moved), CONFIG).up_to_date
 
 

@@ -10,7 +10,7 @@ import pytest
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import scene as scene_format
 from langsurf.stages.colmap import ColmapConfig, run_colmap
-from tests.test_import import rotation, write_images
+from tests.helpers import rotation, write_images
 
 
 def colmap_model(rng: np.random.Generator, n: int) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
