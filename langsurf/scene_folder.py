@@ -194,7 +194,7 @@ def select_views(views: list[V], extra: list[V], spec: str, eval_split: str) -> 
     chosen = []
     by_name = {v.name: i for i, v in enumerate(views)}
     for item in (s.strip() for s in spec.split(",") if s.strip()):
-        index = int(item) if item.isdigit() else by_name.get(item)
+        index = int(item) if item.isdecimal() and item.isascii() else by_name.get(item)
         if index is None or not 0 <= index < len(views):
             raise LangsurfError(f"--views: {item!r} is neither test, train, all, an image index (0-{len(views) - 1}) nor an image name of the scene")
         chosen.append(tagged[index])

@@ -63,6 +63,7 @@ DownscaleOpt = Annotated[
     Optional[int],
     typer.Option(
         "--downscale",
+        min=1,
         help="Image downscale factor, 1 = full resolution. Default: in train, the power of two that brings the longer side to <= 320 px (CPU); "
         "in render, the one the PLY was trained with.",
     ),
@@ -71,7 +72,7 @@ BackgroundOpt = Annotated[
     Optional[Background], typer.Option("--background", help="Background colour. Default: black in train; in render, the one the PLY was trained with.")
 ]
 EvalSplitOpt = Annotated[EvalSplit, typer.Option("--eval-split", help="every8: every 8th image is held out for evaluation; none: train on all images.")]
-SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed (initialisation, order, splits).")]
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Random seed (initialisation, order, splits).")]
 
 
 def optional_value(choice: Enum | None) -> Any:

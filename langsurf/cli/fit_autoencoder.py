@@ -15,12 +15,12 @@ _D = FitAutoencoderConfig()
 
 def fit_autoencoder(
     data: DataArg = Path("."),
-    epochs: Annotated[int, typer.Option(help="Training epochs (LangSplat/paper: 100), cut so that the total stays under --max-steps.")] = _D.epochs,
-    max_steps: Annotated[int, typer.Option(help="Cap on the total number of batches, so that big scenes stay practical on a CPU (a batch takes ~10 ms on 2 cores: 20000 is ~3 min). A 24-view synthetic scene (~4400 segments, 70 batches/epoch) runs all 100 epochs; raise the cap on a GPU.")] = _D.max_steps,
-    batch_size: Annotated[int, typer.Option(help="Batch size (paper: 64).")] = _D.batch_size,
-    lr: Annotated[float, typer.Option(help="Adam learning rate (paper: 7e-4).")] = _D.lr,
-    heldout: Annotated[float, typer.Option(help="Share of the segments held out of training to measure the reconstruction.")] = _D.heldout,
-    seed: Annotated[int, typer.Option(help="Seed of the split, the initialisation and the batch order.")] = _D.seed,
+    epochs: Annotated[int, typer.Option(min=1, help="Training epochs (LangSplat/paper: 100), cut so that the total stays under --max-steps.")] = _D.epochs,
+    max_steps: Annotated[int, typer.Option(min=1, help="Cap on the total number of batches, so that big scenes stay practical on a CPU (a batch takes ~10 ms on 2 cores: 20000 is ~3 min). A 24-view synthetic scene (~4400 segments, 70 batches/epoch) runs all 100 epochs; raise the cap on a GPU.")] = _D.max_steps,
+    batch_size: Annotated[int, typer.Option(min=1, help="Batch size (paper: 64).")] = _D.batch_size,
+    lr: Annotated[float, typer.Option(min=0.0, max=1.0, help="Adam learning rate (paper: 7e-4).")] = _D.lr,
+    heldout: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the segments held out of training to measure the reconstruction.")] = _D.heldout,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the split, the initialisation and the batch order.")] = _D.seed,
     force: ForceOpt = False,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,

@@ -13,7 +13,7 @@ from langsurf.cli.common import JsonOpt, QuietOpt, Timer, print_summary, progres
 def synth(
     out: Annotated[Path, typer.Argument(help="Folder to create (absent or empty): images/, sparse/0 (true poses), gt/.")],
     seed: Annotated[int, typer.Option(help="Seed of the layout: object shapes, colours and positions, cameras, textures.")] = 0,
-    views: Annotated[int, typer.Option(help="Number of views, on a ring around and above the objects.")] = 24,
+    views: Annotated[int, typer.Option(min=2, max=1000, help="Number of views, on a ring around and above the objects.")] = 24,
     width: Annotated[int, typer.Option(help="Image width in pixels.")] = 320,
     height: Annotated[int, typer.Option(help="Image height in pixels.")] = 240,
     objects: Annotated[int, typer.Option(help="Number of objects (2-9); at least one colour is used twice.")] = 6,

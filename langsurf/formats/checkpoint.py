@@ -1,13 +1,15 @@
 """Training checkpoint: everything a resumed run needs to continue exactly where the saved one stopped.
 
-A `torch.save` dict (written atomically) with
+A `torch.save` dict of tensors and plain types only (written atomically, read with `weights_only=True`, so a
+crafted file cannot run code when loaded) with
     format="langsurf.checkpoint", format_version, stage, iteration (iterations done),
     params {name: tensor}, sh_degree, optimizer (state_dict), densify (strategy state),
-    rng {torch, numpy, python}, config (the run's options, a dict), key (digest of inputs + options).
+    rng {torch, numpy (MT19937 keys as a tensor, position, has_gauss, cached_gaussian), python}, config (the run's options, a dict), key (digest of inputs + options).
 """
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
 import random
@@ -39,19 +41,23 @@ class Checkpoint:
 
 
 def rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    _, keys, pos, has_gauss, cached = np.random.get_state()  # a numpy array would need a pickle
+    return {"torch": torch.get_rng_state(), "numpy": [torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached], "python": random.getstate()}
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state(("MT19937", keys.numpy().astype(np.uint32), pos, has_gauss, cached))
     random.setstate(state["python"])
 
 
 def write(path: str | os.PathLike, ckpt: Checkpoint) -> None:
     payload = {"format": KIND, "format_version": FORMAT_VERSION, **ckpt.__dict__}
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)  # in memory: torch's own file writer turns a full disk into an opaque RuntimeError
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(buffer.getbuffer())
 
 
 def read(path: str | os.PathLike) -> Checkpoint:
@@ -59,16 +65,15 @@ def read(path: str | os.PathLike) -> Checkpoint:
     if not path.is_file():
         raise LangsurfError(f"{path}: checkpoint not found; train without --resume to start afresh")
     try:
-        # Our own file with numpy/python RNG states inside, hence weights_only=False.
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, OSError) as e:
-        raise LangsurfError(f"{path}: unreadable checkpoint ({e.__class__.__name__}); delete it and train without --resume") from e
+        payload = torch.load(path, map_location="cpu", weights_only=True)  # tensors and plain types only: never runs code
+    except (RuntimeError, EOFError, pickle.UnpicklingError, OSError, ValueError) as e:
+        raise LangsurfError(f"{path}: unreadable checkpoint ({e.__class__.__name__}); train with --force to start afresh") from e
     if not isinstance(payload, dict) or payload.get("format") != KIND:
         raise LangsurfError(f"{path}: not a langsurf training checkpoint")
     if payload.get("format_version") != FORMAT_VERSION:
-        raise LangsurfError(f"{path}: checkpoint version {payload.get('format_version')} is not supported; train without --resume")
+        raise LangsurfError(f"{path}: checkpoint version {payload.get('format_version')} is not supported; train with --force to start afresh")
     fields = {k: payload[k] for k in Checkpoint.__dataclass_fields__ if k in payload}
     missing = set(Checkpoint.__dataclass_fields__) - set(fields)
     if missing:
-        raise LangsurfError(f"{path}: corrupt checkpoint (no {', '.join(sorted(missing))}); train without --resume")
+        raise LangsurfError(f"{path}: corrupt checkpoint (no {', '.join(sorted(missing))}); train with --force to start afresh")
     return Checkpoint(**fields)

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import glob
 import hashlib
 import json
 import os
+import re
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -23,20 +26,121 @@ from langsurf.errors import LangsurfError
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; on success it is renamed onto `path`, on failure removed.
 
-    A crash or Ctrl-C therefore never leaves a half-written artifact, and an older artifact stays intact.
+    A crash or Ctrl-C therefore never leaves a half-written artifact, and an older artifact stays intact. Temp
+    files of `path` left by a killed run are removed first (`remove_stale_temps`). An OSError while writing (a
+    full disk, an I/O error, a read-only folder) becomes a LangsurfError naming the file and the free space.
+    Given the temp path of an enclosing atomic_path, it yields that path itself (a writer called on it writes
+    in place), so that two files can be published together.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path in _pending:  # the temp of an enclosing atomic_path: write into it, the enclosing one renames
+        try:
+            yield path
+        except OSError as e:
+            raise write_error(_pending[path], e) from e
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(path.parent, f".{path.name}.")
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise write_error(path, e) from e
     os.close(fd)
     tmp_path = Path(tmp)
     os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; an artifact gets the mode any new file would
+    _pending[tmp_path] = path
     try:
         yield tmp_path
-        os.replace(tmp_path, path)
+        _commit(tmp_path, path)
+    except OSError as e:
+        tmp_path.unlink(missing_ok=True)
+        raise write_error(path, e) from e
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+    finally:
+        del _pending[tmp_path]
+
+
+_pending: dict[Path, Path] = {}  # temp path -> the artifact it becomes, while its atomic_path is open
+
+
+def _commit(tmp: Path, path: Path) -> None:
+    """The rename that publishes an artifact (the fault-injection point of tests/test_faults.py)."""
+    os.replace(tmp, path)
+
+
+def write_error(path: Path, e: OSError) -> LangsurfError:
+    """The one-line error of a failed write of `path`: the cause, the free space there, what is left."""
+    folder = next((p for p in [path.parent, *path.parent.parents] if p.exists()), Path("/"))
+    free = shutil.disk_usage(folder).free
+    kept = "the previous file is unchanged" if path.exists() else "nothing was written"
+    return LangsurfError(
+        f"{path}: could not be written ({_cause(e)}); {_size(free)} free in {folder}; {kept}. "
+        "Free some space or choose a writable folder, then rerun"
+    )
+
+
+def _cause(e: OSError) -> str:
+    """The OS's reason; HDF5 raises an OSError without errno and the reason inside a long message."""
+    found = re.search(r"errno = (\d+)", str(e))
+    number = e.errno or (int(found.group(1)) if found else None)
+    return os.strerror(number) if number else str(e).strip().splitlines()[0]
+
+
+def check_writable(folder: str | os.PathLike) -> None:
+    """Raise a LangsurfError now, before any work, if files cannot be created in `folder` (made if missing)."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise LangsurfError(f"{folder}: is a file, not a folder; choose another output folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(prefix=temp_prefix("write-test"), dir=folder):
+            pass
+    except OSError as e:
+        raise LangsurfError(f"{folder}: cannot write there ({_cause(e)}); make it writable or choose another output folder") from e
+
+
+def temp_prefix(name: str) -> str:
+    # The writer's pid is in every temp name, so a later run can tell a killed run's leftovers from a live one's.
+    return f".{name}.{os.getpid()}-"
+
+
+def remove_stale_temps(folder: Path, prefix: str) -> list[Path]:
+    """Remove the temp files and folders `<prefix><pid>-*.tmp` in `folder` whose writing process is gone.
+
+    Says so on stderr, and returns what it removed. Those of a live process (another run writing now) stay.
+    """
+    removed = []
+    for p in folder.glob(f"{glob.escape(prefix)}*.tmp"):
+        pid = p.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+        print(f"removed {p}: a temp file left by an interrupted run (process {pid} is gone)", file=sys.stderr)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def _size(n: float) -> str:
+    for unit in ("bytes", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TB"
 
 
 @contextlib.contextmanager
@@ -49,12 +153,19 @@ def staged_folder(out: str | os.PathLike, force: bool = False) -> Iterator[Path]
     target = Path(out).resolve()  # "." has no name to put a stage beside
     if target.exists() and not force and (not target.is_dir() or any(target.iterdir())):
         raise LangsurfError(f"{out}: already exists and is not empty; choose another output folder or pass --force to replace it")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(target.parent, f".{target.name}.")
+        stage = Path(tempfile.mkdtemp(prefix=temp_prefix(target.name), suffix=".tmp", dir=target.parent))
+    except OSError as e:
+        raise write_error(target, e) from e
     stage.chmod(0o777 & ~_umask())  # mkdtemp makes it private; the result should be an ordinary folder
     try:
         yield stage
         replace_folder(stage, target)
+    except OSError as e:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise write_error(target, e) from e
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
@@ -118,7 +229,7 @@ def open_h5(path: str | os.PathLike, kind: str, supported_versions: tuple[int, .
     try:
         f = h5py.File(path, "r")
     except OSError as e:
-        raise LangsurfError(f"{path}: not a readable HDF5 file ({e.__class__.__name__}); it may be truncated, rerun the stage that writes it") from e
+        raise LangsurfError(f"{path}: not a readable HDF5 file ({e.__class__.__name__}); it may be truncated, rerun the stage that writes it with --force") from e
     with f:
         found = f.attrs.get("format")
         if found != kind:

@@ -3,17 +3,22 @@
 Kernels: `rasterize.cpp` (the cpu rasterizer, `_cpu.py`) and `ssim.cpp` (the fused SSIM of `losses.py`). Each is
 compiled with the numbers it shares with the Python code (`constants.KERNEL_CONSTANTS`) as -D macros.
 The build is cached under $LANGSURF_CACHE (default ~/.cache/langsurf)/torch_extensions, keyed by the source,
-the flags, torch's version and this CPU (it is built with -march=native where the compiler accepts it). If no
+the flags, torch's version and this CPU (it is built with -march=native where the compiler accepts it); an
+flock serialises builds, and a torch build lock left by a killed build is removed (it would hang every run). If no
 C++ compiler works, `available()` is False, a warning says why once, and `rasterize(backend="auto")` falls back
 to the PyTorch reference (and `losses.ssim` to its PyTorch version).
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import platform
+import sys
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 
@@ -82,17 +87,48 @@ def _build(source: str, arch: list[str] | None = None) -> ModuleType:
         arch, key = _native_flags(), _machine_key()
     else:
         key = "arch_" + hashlib.sha1(" ".join(arch).encode()).hexdigest()[:10]
-    name = f"{_KERNELS[source][0]}_{key}"
-    build_dir = _cache_dir() / name
+    build_dir = build_directory(source, arch, key)
     build_dir.mkdir(parents=True, exist_ok=True)
-    return cpp_extension.load(
-        name=name,
-        sources=[str(_CSRC / source)],
-        extra_cflags=cflags(source, arch),
-        extra_ldflags=["-pthread"],
-        build_directory=str(build_dir),
-        verbose=False,
-    )
+    with _build_lock(build_dir):
+        _remove_stale_baton(build_dir)
+        if not (build_dir / f"{build_dir.name}.so").is_file():
+            print(f"building the CPU kernel {source} (first run, ~40 s)", file=sys.stderr, flush=True)
+        return cpp_extension.load(
+            name=build_dir.name,
+            sources=[str(_CSRC / source)],
+            extra_cflags=cflags(source, arch),
+            extra_ldflags=["-pthread"],
+            build_directory=str(build_dir),
+            verbose=False,
+        )
+
+
+def build_directory(source: str, arch: list[str], key: str) -> Path:
+    """The cache folder of one build; its name (also the module's) is keyed on the source and its flags, so two
+    checkouts with different kernels sharing the cache never rebuild over each other."""
+    content = (_CSRC / source).read_bytes() + " ".join(cflags(source, arch)).encode()
+    return _cache_dir() / f"{_KERNELS[source][0]}_{key}_{hashlib.sha1(content).hexdigest()[:10]}"
+
+
+@contextmanager
+def _build_lock(build_dir: Path) -> Iterator[None]:
+    """An flock beside the build folder, held while building or loading: the kernel frees it when its holder dies."""
+    with open(build_dir.with_name(build_dir.name + ".flock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _remove_stale_baton(build_dir: Path) -> None:
+    """torch's own build lock (a plain file, waited on forever) left by a process killed while building.
+
+    Every langsurf build takes `_build_lock` first, so while it is held a `lock` in the folder has no live owner."""
+    baton = build_dir / "lock"
+    if baton.exists():
+        baton.unlink(missing_ok=True)
+        print(f"removed {baton}: a build lock left by an interrupted build", file=sys.stderr, flush=True)
 
 
 def extension(source: str) -> ModuleType:

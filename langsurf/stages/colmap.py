@@ -38,7 +38,7 @@ import pycolmap
 from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import scene as scene_format
-from langsurf.formats.common import file_digest, read_json_attr, replace_folder
+from langsurf.formats.common import file_digest, check_writable, read_json_attr, remove_stale_temps, replace_folder, temp_prefix
 from langsurf.formats.scene import Scene
 from langsurf.importers import ImportedScene, colmap_model, digest_files, is_image, strecha, transforms_json
 from langsurf.progress import Progress, no_progress
@@ -92,6 +92,7 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
     _check_config(config)
     if not data_dir.is_dir():
         raise LangsurfError(f"{data_dir}: not a folder")
+    check_writable(data_dir)
     scene_path = data_dir / scene_folder.SCENE
     if scene_path.is_dir():
         raise LangsurfError(f"{scene_path}: is a folder, not a scene.h5 file; move it away (--force does not delete folders)")
@@ -246,7 +247,8 @@ def _check_imported(imported: ImportedScene, sizes: dict[Path, tuple[int, int]])
 def _workspace(data_dir: Path) -> Iterator[Path]:
     """A temporary folder inside DATA (same file system, so results move in by renaming), removed at the end."""
     try:
-        work = Path(tempfile.mkdtemp(prefix=".langsurf-colmap-", dir=data_dir))
+        remove_stale_temps(data_dir, ".langsurf-colmap.")
+        work = Path(tempfile.mkdtemp(prefix=temp_prefix("langsurf-colmap"), suffix=".tmp", dir=data_dir))
     except OSError as e:
         raise LangsurfError(f"{data_dir}: cannot write into the scene folder ({e.strerror})") from e
     try:

@@ -27,7 +27,7 @@ from langsurf import scene_folder
 from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats import scene as scene_format
-from langsurf.formats.common import file_digest
+from langsurf.formats.common import check_writable, file_digest
 from langsurf.formats.hcam import Hcam, HcamImage
 from langsurf.models.base import LEVELS, DenseEncoder, MaskGenerator
 from langsurf.models.registry import make_encoder, make_mask_generator
@@ -70,6 +70,7 @@ def run_extract_hcam(data: Path, config: ExtractHcamConfig, progress: Progress =
     scene_path = data / scene_folder.SCENE
     if config.max_image_size < 0:
         raise LangsurfError(f"--max-image-size {config.max_image_size}: must be positive, or 0 for full size")
+    check_writable(data)
     scene = scene_folder.read_scene(scene_path)
     encoder = make_encoder(config.encoder)
     masker = make_mask_generator(config.masks)

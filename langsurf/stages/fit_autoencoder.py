@@ -1,7 +1,8 @@
 """Stage `fit-autoencoder`: LangSplat's autoencoder on every segment feature of hcam.h5.
 
-Writes autoencoder.h5 and then the 3-d latent of every segment back into hcam.h5 (both atomically; hcam.h5
-records the digest of the autoencoder.h5 that made its latents, so a crash between the two writes is detected).
+Writes the 3-d latent of every segment back into hcam.h5 and then autoencoder.h5 (both atomically, once both
+are checked finite; hcam.h5 records the digest of the autoencoder.h5 that made its latents, so a crash between
+the two renames is detected).
 A random share of the segments is held out of training to measure the reconstruction cosine similarity.
 """
 
@@ -16,10 +17,10 @@ import numpy as np
 import torch
 
 from langsurf import scene_folder
-from langsurf.errors import Interrupted, LangsurfError
+from langsurf.errors import Interrupted, LangsurfError, check_range
 from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import hcam as hcam_format
-from langsurf.formats.common import file_digest
+from langsurf.formats.common import atomic_path, check_writable, file_digest
 from langsurf.models import autoencoder as ae_model
 from langsurf.models.base import LEVELS
 from langsurf.progress import Progress, no_progress
@@ -36,6 +37,14 @@ class FitAutoencoderConfig:
     heldout: float = 0.1  # share of the segments held out of training
     seed: int = 0
     force: bool = False
+
+    def __post_init__(self) -> None:
+        for option, value in (("--epochs", self.epochs), ("--max-steps", self.max_steps), ("--batch-size", self.batch_size)):
+            check_range(option, value, 1)
+        check_range("--seed", self.seed, 0)
+        check_range("--lr", self.lr, 0, 1, above=True)
+        if not 0.0 < self.heldout < 1.0:
+            raise LangsurfError(f"--heldout {self.heldout}: must be between 0 and 1")
 
 
 @dataclass
@@ -57,8 +66,7 @@ def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Prog
     """Fit DATA/autoencoder.h5 on the features of DATA/hcam.h5 and write the latents into hcam.h5."""
     start = time.perf_counter()
     scene_path, hcam_path, out = data / scene_folder.SCENE, data / scene_folder.HCAM, data / scene_folder.AUTOENCODER
-    if not 0.0 < config.heldout < 1.0:
-        raise LangsurfError(f"--heldout {config.heldout}: must be between 0 and 1")
+    check_writable(data)
     scene = scene_folder.read_scene(scene_path)
     hcam, _ = scene_folder.read_hcam(scene, scene_path, hcam_path)
 
@@ -85,12 +93,19 @@ def run_fit_autoencoder(data: Path, config: FitAutoencoderConfig, progress: Prog
         raise Interrupted(f"fit-autoencoder stopped before the end: nothing was written, {hcam_path} is unchanged; run the same command again") from None
     held_cos = ae_model.reconstruction_cosine(model, held)
     train_cos = ae_model.reconstruction_cosine(model, train)
-
-    ae_format.write(out, ae_format.Autoencoder(model, hcam.encoder, float(held_cos.mean()), {"features": features_digest}, options))
+    weights_finite = all(bool(torch.isfinite(v).all()) for v in model.state_dict().values() if v.is_floating_point())
+    if not (weights_finite and np.isfinite(held_cos).all() and np.isfinite(train_cos).all()):
+        raise LangsurfError(f"fit-autoencoder diverged with --lr {config.lr} (weights or reconstructions are not finite); nothing was written; lower --lr")
     for img in hcam.images:
         img.latents = {level: ae_model.encode(model, img.features[level]) for level in LEVELS}
-    hcam.autoencoder = file_digest(out)
-    hcam_format.write(hcam_path, hcam)
+    hcam.validate(str(hcam_path))
+
+    # The pair changes together: autoencoder.h5 goes into place only once hcam.h5 (which records its digest) is
+    # written, so a failed write leaves both old; a crash between the two renames shows as a digest mismatch.
+    with atomic_path(out) as ae_tmp:
+        ae_format.write(ae_tmp, ae_format.Autoencoder(model, hcam.encoder, float(held_cos.mean()), {"features": features_digest}, options))
+        hcam.autoencoder = file_digest(ae_tmp)
+        hcam_format.write(hcam_path, hcam)
     return FitAutoencoderResult(
         path=out, hcam_path=hcam_path, up_to_date=False, segments=len(features), train_segments=len(train),
         heldout_segments=n_held, epochs=epochs, heldout_cosine=float(held_cos.mean()),

@@ -30,7 +30,7 @@ import numpy as np
 
 from langsurf import scene_folder
 from langsurf.errors import LangsurfError, listing
-from langsurf.formats.common import atomic_path, file_digest, provenance
+from langsurf.formats.common import atomic_path, check_writable, file_digest, provenance
 from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder
@@ -111,6 +111,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     query = encoder.encode_text(config.text)  # [D]; raises for text the encoder cannot embed
     negatives = rel.negative_embeddings(encoder)  # [4, D]
     own_folder = _check_folder(paths.heatmaps, config.force)
+    check_writable(paths.heatmaps)
 
     index = {img.name: i for i, img in enumerate(scene.images)}
     max_image_size = int(hcam.options.get("max_image_size", 0))

@@ -17,9 +17,9 @@ import numpy as np
 import torch
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import LangsurfError, check_range
 from langsurf.formats import gaussians as ply_format
-from langsurf.formats.common import atomic_path
+from langsurf.formats.common import atomic_path, check_writable
 from langsurf.progress import Progress, no_progress
 from langsurf.scene_folder import View
 from langsurf.splat import losses
@@ -41,6 +41,9 @@ class RenderConfig:
     background: str | None = None  # default: the one the PLY was trained with (else black)
     backend: str = "auto"
 
+    def __post_init__(self) -> None:
+        check_range("--downscale", self.downscale, 1)
+
 
 @dataclass
 class RenderResult:
@@ -51,6 +54,7 @@ class RenderResult:
 
 
 def run_render(paths: RenderPaths, config: RenderConfig, progress: Progress = no_progress) -> RenderResult:
+    check_writable(paths.out_dir)
     scene = scene_folder.read_scene(paths.scene)
     data = ply_format.read(paths.ply)
     options = data.provenance.get("options", {})

@@ -38,6 +38,9 @@ FLOOR_LAB = np.array([68.0, 2.0, 9.0])  # warm grey
 WALL_LABS = (np.array([74.0, 1.0, 6.0]), np.array([80.0, 0.0, 0.0]), np.array([78.0, 3.0, 13.0]), np.array([66.0, -1.0, -4.0]))
 
 
+MAX_VIEWS = 1000  # a ring of 1000 views is already ~1 GB of PNGs at 320x240
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What to generate; everything else is drawn from `seed`."""
@@ -52,8 +55,8 @@ class SynthConfig:
     arc: float = 360.0  # degrees of the ring the cameras cover (less: a denser arc, e.g. for a quick SfM run)
 
     def validate(self) -> None:
-        if self.views < 2:
-            raise LangsurfError(f"--views {self.views}: need at least 2 views")
+        if not 2 <= self.views <= MAX_VIEWS:
+            raise LangsurfError(f"--views {self.views}: must be 2..{MAX_VIEWS}")
         if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
             raise LangsurfError(f"--width {self.width} --height {self.height}: each side must be 16..4096 pixels")
         if not 2 <= self.objects <= len(COLOURS) + 1:

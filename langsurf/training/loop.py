@@ -28,6 +28,7 @@ from torch import Tensor
 from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import checkpoint as ckpt_format
 from langsurf.formats import gaussians as ply_format
+from langsurf.formats.common import check_writable
 from langsurf.progress import Progress, no_progress
 from langsurf.scene_folder import View
 from langsurf.splat import losses
@@ -122,6 +123,7 @@ _RECORDED = ("iterations", "seconds", "cpu_seconds", "gaussians", "train_psnr", 
 
 def run_stage(spec: StageSpec, paths: TrainPaths, progress: Progress = no_progress, resume: bool = False, force: bool = False) -> TrainResult:
     """Train one stage as `spec` declares; see the module docstring."""
+    check_writable(paths.out.parent)  # before the training, not when it first saves
     s = spec.setup(paths)
     key = _key(s.inputs, s.options)
     w, h = s.train_views[0].camera.width, s.train_views[0].camera.height
@@ -135,11 +137,19 @@ def run_stage(spec: StageSpec, paths: TrainPaths, progress: Progress = no_progre
         previous = ply_format.read_provenance(paths.out)
         if previous.get("key") == key and "result" in previous:
             return result(True, previous["result"])
+        made = "with other inputs or options" if previous else "by another tool"
+        raise LangsurfError(f"{paths.out} exists and was made {made}; pass --force to replace it, or --out to write elsewhere")
+    if paths.checkpoint.is_file() and not force and not resume:
+        raise LangsurfError(
+            f"{paths.checkpoint}: a checkpoint of an earlier run exists; continue it with --resume, or pass --force to start again"
+        )
 
     if resume:
         ck = ckpt_format.read(paths.checkpoint)
         if ck.key != key or ck.stage != spec.number:
-            raise LangsurfError(f"{paths.checkpoint}: checkpoint is from other inputs or options; rerun without --resume (or with the same options)")
+            raise LangsurfError(
+                f"{paths.checkpoint}: checkpoint is from other inputs or options; resume with the same options, or pass --force without --resume to start again"
+            )
         g = Gaussians.from_tensors(ck.params, ck.sh_degree)
         optimizer = make_optimizer(g, spec.learning_rates(), spec.frozen)
         optimizer.load_state_dict(ck.optimizer)

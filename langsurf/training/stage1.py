@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from langsurf import scene_folder
+from langsurf.errors import check_range
 from langsurf.scene_folder import View
 from langsurf.splat import losses
 from langsurf.splat.densify import DensifyStrategy
@@ -60,9 +61,26 @@ class TrainConfig:
     eval_every: int = 0  # evaluate the test views every this many iterations (0: only at the end)
     backend: str = "auto"
 
+    def __post_init__(self) -> None:
+        """Every option in its range before any work (the CLI's typer ranges, for Python callers too)."""
+        for option, value, low in (
+            ("--iterations", self.iterations, 1), ("--downscale", self.downscale, 1), ("--seed", self.seed, 0),
+            ("--sh-every", self.sh_every, 1), ("--max-gaussians", self.max_gaussians, 1), ("--densify-from", self.densify_from, 0),
+            ("--densify-until", self.densify_until, 0), ("--densify-every", self.densify_every, 1),
+            ("--opacity-reset-every", self.opacity_reset_every, 0), ("--save-every", self.save_every, 0), ("--eval-every", self.eval_every, 0),
+            ("--l1-weight", self.l1_weight, 0), ("--ssim-weight", self.ssim_weight, 0), ("--flatten-weight", self.flatten_weight, 0),
+            ("random_points", self.random_points, 1), ("lr_means_steps", self.lr_means_steps, 1),
+        ):
+            check_range(option, value, low)
+        check_range("--sh-degree", self.sh_degree, 0, 3)
+        for option, value in (("--grad-threshold", self.grad_threshold), ("lr_means", self.lr_means), ("lr_means_final", self.lr_means_final),
+                              ("lr_scales", self.lr_scales), ("lr_quats", self.lr_quats), ("lr_opacity", self.lr_opacity), ("lr_sh", self.lr_sh)):
+            check_range(option, value, 0, above=True)
+        check_range("init_opacity", self.init_opacity, 0, 1, above=True)
+
     def resolve(self, n_train: int, width: int, height: int) -> "TrainConfig":
         """A copy with every automatic field filled in from the scene (training views, image size)."""
-        it = self.iterations or int(min(7000, max(2000, 180 * n_train)))
+        it = self.iterations if self.iterations is not None else int(min(7000, max(2000, 180 * n_train)))
         return dataclasses.replace(
             self,
             iterations=it,
