@@ -77,8 +77,9 @@ def test_rerun_is_up_to_date_unless_forced(tiny: Path, tmp_path: Path) -> None:
     again = _train(*args)
     assert again.returncode == 0 and json.loads(again.stdout.splitlines()[-1])["up_to_date"] is True
     assert (data / "stage1.ply").stat().st_mtime_ns == mtime
-    changed = _train(*args[:-1], "--seed", "1", "--json")
-    assert json.loads(changed.stdout.splitlines()[-1])["up_to_date"] is False
+    changed = _train(*args[:-1], "--seed", "1", "--json")  # another result to the same path only with --force
+    assert "exists and was made with other inputs or options; pass --force" in _error(changed)
+    assert (data / "stage1.ply").stat().st_mtime_ns == mtime
     forced = _train(*args, "--seed", "1", "--force")
     assert json.loads(forced.stdout.splitlines()[-1])["up_to_date"] is False
 
