@@ -8,6 +8,7 @@ elsewhere. `fault_at_rename` makes the atomic writer fail at its rename, a full 
 from __future__ import annotations
 
 import errno
+import json
 import os
 import pickle
 import shutil
@@ -467,3 +468,40 @@ def test_stale_temp_files_are_removed_by_the_next_write(data: Path, capsys: pyte
     assert not dead.exists() and live.exists() and not colmap_dir.exists()
     live.unlink()
     assert not temp_files(data)
+
+
+# 9, 10. hostile importer input
+
+
+def _transforms(tiny_scene: Path, folder: Path, frames: list[str], **meta: object) -> Path:
+    shutil.copytree(tiny_scene / "images", folder / "images")
+    rows = [{"file_path": f"images/{name}", "transform_matrix": np.eye(4).tolist()} for name in frames]
+    (folder / "transforms.json").write_text(json.dumps({"fl_x": 60.0, "w": 64, "h": 48, **meta, "frames": rows}))
+    return folder
+
+
+@pytest.mark.parametrize("frames, meta, expected", [
+    (["v00.png", "v01.png", "v00.png"], {}, "frame 2 lists the image images/v00.png of frame 0 again"),
+    (["v00.png", "v01.png"], {"cx": float("nan")}, "frame 0 cx = nan: must be a finite number"),
+    (["v00.png", "v01.png"], {"fl_x": None, "camera_angle_x": 0}, "frame 0 camera_angle_x = 0: must be an angle"),
+])  # fmt: skip
+def test_bad_transforms_json(tiny_scene: Path, tmp_path: Path, frames: list[str], meta: dict, expected: str) -> None:
+    data = _transforms(tiny_scene, tmp_path / "t", frames, **meta)
+    # In a subprocess: the repeated frame was a SIGABRT inside COLMAP, which would end this test session.
+    run = subprocess.run([sys.executable, "-m", "langsurf.cli.main", "colmap", str(data), "--from", "transforms", "--quiet"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    assert expected in run.stderr and "langsurf-colmap" not in run.stderr
+    assert not (data / "scene.h5").exists() and not list(data.glob(".*"))
+
+
+def test_png_header_claiming_a_huge_image(tiny_scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import struct
+    import zlib
+
+    data = _transforms(tiny_scene, tmp_path / "t", ["v00.png", "v01.png"])
+    png = (data / "images" / "v01.png").read_bytes()
+    ihdr = struct.pack(">II", 100000, 100000) + png[24:29]  # the IHDR chunk's width, height, then depth..interlace
+    (data / "images" / "v01.png").write_bytes(png[:16] + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr)) + png[33:])
+    message = one_line_error(capsys, "colmap", str(data), "--from", "transforms", "--quiet")
+    assert message.startswith(f"error: {data / 'images' / 'v01.png'}: unreadable image")

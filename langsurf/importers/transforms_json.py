@@ -19,6 +19,7 @@ borders). Frames whose image file is missing are skipped and counted.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -91,16 +92,24 @@ def _intrinsics(path: Path, meta: dict[str, Any], frame: dict[str, Any], index: 
     w, h = int(d["w"]), int(d["h"])
     if d["fl_x"] is None and d["camera_angle_x"] is None:
         raise LangsurfError(f"{path}: missing key 'fl_x' (or 'camera_angle_x') for frame {index}")
-    fx = float(d["fl_x"]) if d["fl_x"] is not None else 0.5 * w / np.tan(0.5 * float(d["camera_angle_x"]))
+    for key in ("camera_angle_x", "camera_angle_y"):
+        if d[key] is not None and not 0 < float(d[key]) < math.pi:
+            raise LangsurfError(f"{path}: frame {index} {key} = {d[key]}: must be an angle in radians between 0 and pi")
+    fx = float(d["fl_x"]) if d["fl_x"] is not None else 0.5 * w / math.tan(0.5 * float(d["camera_angle_x"]))
     if d["fl_y"] is not None:
         fy = float(d["fl_y"])
     elif d["camera_angle_y"] is not None:
-        fy = 0.5 * h / np.tan(0.5 * float(d["camera_angle_y"]))
+        fy = 0.5 * h / math.tan(0.5 * float(d["camera_angle_y"]))
     else:
         fy = fx
     cx = float(d["cx"]) if d["cx"] is not None else w / 2.0
     cy = float(d["cy"]) if d["cy"] is not None else h / 2.0
     dist = np.array([float(d[k] or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")])
+    values = {"w": w, "h": h, "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, **dict(zip(("k1", "k2", "p1", "p2", "k3"), dist))}
+    for key, value in values.items():
+        if not math.isfinite(value) or (key in ("w", "h", "fl_x", "fl_y") and value <= 0):
+            kind = "a positive number" if key in ("w", "h", "fl_x", "fl_y") else "a finite number"
+            raise LangsurfError(f"{path}: frame {index} {key} = {value}: must be {kind}")
     return Camera("OPENCV" if np.any(dist) else "PINHOLE", w, h, fx, fy, cx, cy, distortion=dist)
 
 
@@ -110,11 +119,15 @@ def load(data_dir: Path, work_dir: Path) -> ImportedScene:
     meta = read_json(data_dir)
     frames = []  # (image path, Camera, R, t)
     skipped = 0
+    seen: dict[Path, int] = {}
     for i, frame in enumerate(meta["frames"]):
         image = frame_path(data_dir, frame["file_path"])
         if image is None:
             skipped += 1
             continue
+        if image in seen:
+            raise LangsurfError(f"{path}: frame {i} lists the image {frame['file_path']} of frame {seen[image]} again; list each image once")
+        seen[image] = i
         try:
             c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
             camera = _intrinsics(path, meta, frame, i, image)

@@ -225,7 +225,10 @@ def _read_sizes(paths: list[Path], progress: Progress) -> dict[Path, tuple[int, 
     for i, path in enumerate(paths):
         if path.stat().st_size == 0:
             raise LangsurfError(f"{path}: empty (zero-byte) image file; remove or replace it")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        try:
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error as e:  # OpenCV refuses a header that claims more pixels than it allows
+            raise LangsurfError(f"{path}: unreadable image ({str(e).strip().splitlines()[-1]}); remove or replace it") from e
         if img is None:
             raise LangsurfError(f"{path}: unreadable image; remove or replace it")
         sizes[path] = (img.shape[1], img.shape[0])
