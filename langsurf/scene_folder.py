@@ -80,7 +80,10 @@ def read_image(path: Path, max_size: int = 0) -> np.ndarray:
 
 def read_pixels(path: Path) -> np.ndarray:
     """An image as stored: [H, W] or [H, W, C] (BGR, BGRA), its bit depth kept; EXIF orientation ignored."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | _AS_STORED)
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | _AS_STORED)
+    except cv2.error as e:  # OpenCV refuses a header that claims more pixels than it allows
+        raise LangsurfError(f"{path}: unreadable image ({str(e).strip().splitlines()[-1]}); remove or replace it") from e
     if img is None:
         raise LangsurfError(f"{path}: not a readable image; remove or replace it")
     return img
@@ -209,7 +212,7 @@ def select_views(views: list[V], extra: list[V], spec: str, eval_split: str) -> 
     chosen = []
     by_name = {v.name: i for i, v in enumerate(views)}
     for item in (s.strip() for s in spec.split(",") if s.strip()):
-        index = int(item) if item.isdigit() else by_name.get(item)
+        index = int(item) if item.isdecimal() and item.isascii() else by_name.get(item)
         if index is None or not 0 <= index < len(views):
             raise LangsurfError(f"--views: {item!r} is neither test, train, all, an image index (0-{len(views) - 1}) nor an image name of the scene")
         chosen.append(tagged[index])

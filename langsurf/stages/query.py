@@ -47,7 +47,7 @@ from langsurf.formats import pointcloud
 from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import scene as scene_format
-from langsurf.formats.common import atomic_path, file_digest, provenance
+from langsurf.formats.common import atomic_path, check_writable, file_digest, provenance
 from langsurf.models import autoencoder
 from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
@@ -132,6 +132,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     query = encoder.encode_text(config.text)  # [D]; raises for text the encoder cannot embed
     negatives = rel.negative_embeddings(encoder)  # [4, D]
     own_folder = _check_folder(paths.heatmaps, config.force)
+    check_writable(paths.heatmaps)
 
     result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0)
     written: list[str] = []

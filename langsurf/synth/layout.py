@@ -47,6 +47,9 @@ PATTERNS = ("plain", "checker", "stripes", "blotches")  # object textures; patte
 PATTERN_SIZE = 0.09  # metres: checker cell side, stripe width, blotch size
 
 
+MAX_VIEWS = 1000  # a ring of 1000 views is already ~1 GB of PNGs at 320x240
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What to generate; everything else is drawn from `seed`."""
@@ -70,8 +73,8 @@ class SynthConfig:
     colours: str = "chromatic"  # object colours: chromatic (COLOURS) | all (also NEUTRAL_COLOURS, black and white)
 
     def validate(self) -> None:
-        if self.views < 2:
-            raise LangsurfError(f"--views {self.views}: need at least 2 views")
+        if not 2 <= self.views <= MAX_VIEWS:
+            raise LangsurfError(f"--views {self.views}: must be 2..{MAX_VIEWS}")
         if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
             raise LangsurfError(f"--width {self.width} --height {self.height}: each side must be 16..4096 pixels")
         if self.objects < 2:
