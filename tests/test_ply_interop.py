@@ -8,7 +8,8 @@ import pytest
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import gaussians as ply_format
-from langsurf.formats import ply
+from langsurf.formats import mesh as mesh_format
+from langsurf.formats import ply, pointcloud
 from langsurf.formats.gaussians import GaussianData
 from tests.ply_interop import check_header, check_readers
 
@@ -41,7 +42,15 @@ def test_every_kind_of_ply_opens_in_other_tools(tmp_path: Path) -> None:
     ply.write(tmp_path / "pc.ply", pts, comments=["relevancy: LERF relevancy of the text query"])
     ply.write(tmp_path / "mesh.ply", pts, faces=np.array([[0, 1, 2], [3, 4, 5]]))
     files |= {tmp_path / "pc.ply": (6, 0), tmp_path / "mesh.ply": (6, 2)}
+    # what query --out and export-mesh write, through their own format modules
+    xyz = np.random.default_rng(0).normal(size=(7, 3))
+    pointcloud.write(tmp_path / "answer.ply", xyz, np.full((7, 3), 0.5), np.linspace(0, 1, 7))
+    mesh_format.write(tmp_path / "tsdf.ply", mesh_format.Mesh(xyz.astype(np.float32), np.zeros((7, 3), np.uint8), np.array([[0, 1, 2], [4, 5, 6]])))
+    files |= {tmp_path / "answer.ply": (7, 0), tmp_path / "tsdf.ply": (7, 2)}
     check_readers(files)
+    back_mesh = mesh_format.read(tmp_path / "tsdf.ply")
+    np.testing.assert_allclose(back_mesh.vertices, xyz.astype(np.float32))
+    np.testing.assert_array_equal(back_mesh.triangles, [[0, 1, 2], [4, 5, 6]])
     back = ply.read_vertices(tmp_path / "pc.ply", ply.read_header(tmp_path / "pc.ply"))
     np.testing.assert_array_equal(back["relevancy"], pts["relevancy"])
     assert back.dtype["red"] == np.uint8

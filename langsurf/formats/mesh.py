@@ -2,10 +2,12 @@
 
     ply
     format binary_little_endian 1.0
-    comment langsurf mesh FORMAT_VERSION
     element vertex V      property float x, y, z; property uchar red, green, blue
     element face F        property list uchar int vertex_indices
+    comment langsurf mesh FORMAT_VERSION
     end_header
+
+(written by `formats/ply.py`: graphdeco's header order, which readers that take the count from line 3 need)
 
 Coordinates are in the frame and units of the input poses. Provenance (inputs, options) goes into a JSON
 sidecar `<name>.json` beside the PLY, not into header comments (RPly refuses header lines over 1 KB).
@@ -21,10 +23,11 @@ from typing import Any
 import numpy as np
 
 from langsurf.errors import LangsurfError
+from langsurf.formats import ply
 from langsurf.formats.common import atomic_path
 
 FORMAT_VERSION = 1
-_MAGIC = f"comment langsurf mesh {FORMAT_VERSION}"
+_MAGIC = f"langsurf mesh {FORMAT_VERSION}"
 
 
 @dataclass
@@ -41,38 +44,25 @@ def provenance_path(path: Path) -> Path:
 
 def write(path: Path, mesh: Mesh) -> None:
     """Write `mesh` (and its provenance sidecar) atomically."""
-    v, f = len(mesh.vertices), len(mesh.triangles)
-    header = ["ply", "format binary_little_endian 1.0", _MAGIC, f"element vertex {v}",
-              "property float x", "property float y", "property float z",
-              "property uchar red", "property uchar green", "property uchar blue",
-              f"element face {f}", "property list uchar int vertex_indices", "end_header"]  # fmt: skip
-    vertex = np.empty(v, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
-    vertex["xyz"], vertex["rgb"] = mesh.vertices, mesh.colors
-    face = np.empty(f, dtype=[("n", "u1"), ("idx", "<i4", 3)])
-    face["n"], face["idx"] = 3, mesh.triangles
-    with atomic_path(path) as tmp, open(tmp, "wb") as out:
-        out.write(("\n".join(header) + "\n").encode("ascii"))
-        out.write(vertex.tobytes())
-        out.write(face.tobytes())
+    vertices = np.asarray(mesh.vertices, dtype=np.float32)
+    colors = np.asarray(mesh.colors, dtype=np.uint8)
+    columns = {axis: vertices[:, i] for i, axis in enumerate("xyz")}
+    columns.update({channel: colors[:, i] for i, channel in enumerate(("red", "green", "blue"))})
+    ply.write(path, ply.vertex_array(columns), faces=np.asarray(mesh.triangles), comments=[_MAGIC])
     with atomic_path(provenance_path(path)) as tmp:
         tmp.write_text(json.dumps({"format": "langsurf.mesh", "format_version": FORMAT_VERSION, **mesh.provenance}, indent=1, default=str))
 
 
 def read(path: Path) -> Mesh:
     """A mesh this module wrote; anything else is a LangsurfError."""
-    with open(path, "rb") as f:
-        lines = []
-        while not lines or lines[-1] != "end_header":
-            line = f.readline()
-            if not line or len(lines) > 20:
-                raise LangsurfError(f"{path}: not a langsurf mesh PLY (no end_header)")
-            lines.append(line.decode("ascii", "replace").strip())
-        body = f.read()
-    if len(lines) < 4 or lines[2] != _MAGIC:
+    header = ply.read_header(path)
+    vertex, face = header.element("vertex"), header.element("face")
+    if _MAGIC not in header.comments or vertex is None or face is None:
         raise LangsurfError(f"{path}: not a langsurf mesh PLY of format version {FORMAT_VERSION}; rerun `langsurf export-mesh`")
-    v, n = int(lines[3].split()[-1]), int(next(x for x in lines if x.startswith("element face")).split()[-1])
-    vertex = np.frombuffer(body, dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)], count=v)
-    face = np.frombuffer(body, dtype=[("n", "u1"), ("idx", "<i4", 3)], count=n, offset=vertex.nbytes)
+    v = ply.read_vertices(path, header)
+    tri = np.fromfile(path, dtype=[("n", "u1"), ("idx", "<i4", 3)], count=face.count, offset=header.data_offset + v.nbytes)
     side = provenance_path(path)
     provenance = json.loads(side.read_text()) if side.is_file() else {}
-    return Mesh(vertex["xyz"].copy(), vertex["rgb"].copy(), face["idx"].copy(), provenance)
+    xyz = np.stack([v[a] for a in "xyz"], axis=1).astype(np.float32)
+    rgb = np.stack([v[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
+    return Mesh(xyz, rgb, tri["idx"].copy(), provenance)
