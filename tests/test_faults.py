@@ -505,3 +505,30 @@ def test_png_header_claiming_a_huge_image(tiny_scene: Path, tmp_path: Path, caps
     (data / "images" / "v01.png").write_bytes(png[:16] + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr)) + png[33:])
     message = one_line_error(capsys, "colmap", str(data), "--from", "transforms", "--quiet")
     assert message.startswith(f"error: {data / 'images' / 'v01.png'}: unreadable image")
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("element vertex 24x94", "malformed PLY header line"),
+    ("element vertex -5", "malformed PLY header line"),
+    ("comment langsurf_format_version X", "format version must be a number"),
+])
+def test_a_damaged_gaussian_ply_header_is_one_line(tmp_path: Path, bad: str, message: str) -> None:
+    """Issue 23 case 11: a damaged header is a LangsurfError naming the file, never a traceback or a silent read."""
+    path = tmp_path / "stage1.ply"
+    n = 4
+    data = ply_format.GaussianData(*(np.zeros(s, np.float32) for s in ((n, 3), (n, 3), (n, 0, 3), (n,), (n, 3))),
+                                   np.tile(np.float32([1, 0, 0, 0]), (n, 1)), {}, {})
+    ply_format.write(path, data)
+    raw = path.read_bytes()
+    head, body = raw.split(b"end_header\n", 1)
+    lines = head.decode().splitlines()
+    if bad.startswith("element"):
+        lines[2] = bad
+    else:
+        lines = [line for line in lines if not line.startswith("comment")] + [bad]
+    path.write_bytes(("\n".join(lines) + "\nend_header\n").encode() + body)
+    with pytest.raises(LangsurfError, match=message):
+        ply_format.read(path)
+    path.write_bytes(raw[: len(raw) - 20])  # truncated vertex data
+    with pytest.raises(LangsurfError, match="truncated"):
+        ply_format.read(path)

@@ -182,7 +182,10 @@ def read(path: str | os.PathLike) -> GaussianData:
     header = ply.read_header(path)
     for comment in header.comments:
         if comment.startswith("langsurf_format_version "):
-            version = int(comment.split()[1])
+            word = comment.split()[1]
+            if not word.isdigit():
+                raise LangsurfError(f"{path}: malformed PLY header comment {comment!r}: the format version must be a number")
+            version = int(word)
             if version > FORMAT_VERSION:
                 raise LangsurfError(f"{path}: Gaussian PLY format version {version} is newer than this langsurf supports ({FORMAT_VERSION})")
     vertex = header.element("vertex")
