@@ -14,6 +14,7 @@ import torch
 from langsurf.cli.main import main
 from langsurf.formats import scene as scene_format
 from langsurf.formats.gaussians import GaussianData
+from langsurf.formats.hcam import HcamImage
 from langsurf.formats.scene import Camera, PosedImage, Scene
 from langsurf.splat.rasterize import RenderCamera
 
@@ -133,3 +134,18 @@ def graphdeco_ply(path: Path, data: GaussianData, dtype: str = "<f4", extra: lis
     fmt = "binary_big_endian" if dtype.startswith(">") else "binary_little_endian"
     header = f"ply\nformat {fmt} 1.0\nelement vertex {n}\n" + "".join(f"property {ply_type} {p}\n" for p in names) + "end_header\n"
     path.write_bytes(header.encode() + table.astype(dtype).tobytes())
+
+
+def gaussian_data(n: int = 7, degree: int = 3, features: tuple[str, ...] = (), seed: int = 0) -> GaussianData:
+    """n random Gaussians of SH `degree` with 3-wide `features`, provenance {"stage": 1}."""
+    rng = np.random.default_rng(seed)
+    k = (degree + 1) ** 2 - 1
+    f = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    return GaussianData(f(n, 3), f(n, 3), f(n, k, 3), f(n), f(n, 3), f(n, 4), {name: f(n, 3) for name in features}, {"stage": 1})
+
+
+def hcam_image(name: str = "a.png", m: int = 2, d: int = 4) -> HcamImage:
+    """A 1x3-pixel hcam image with m one-hot segment features of width d at every level."""
+    feats = np.eye(m, d, dtype=np.float32)
+    seg = np.array([[0, 1, -1]], np.int32)
+    return HcamImage(name, "d" * 64, {lv: seg for lv in "sml"}, {lv: feats for lv in "sml"})

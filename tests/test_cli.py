@@ -43,9 +43,9 @@ def test_info_reports_scene_contents(tmp_path: Path) -> None:
 
 def test_info_lists_per_image_arrays_once(tmp_path: Path) -> None:
     from langsurf.formats import hcam as hcam_format
-    from tests.test_hcam import _image
+    from tests.helpers import hcam_image
 
-    images = [_image(f"{i}.png", m=2 + i % 3) for i in range(60)]
+    images = [hcam_image(f"{i}.png", m=2 + i % 3) for i in range(60)]
     hcam_format.write(tmp_path / "hcam.h5", hcam_format.Hcam("palette", "classic", 4, images, {"scene": "x"}, {}))
     r = langsurf("info", str(tmp_path / "hcam.h5"), "--json")
     arrays = json.loads(r.stdout.splitlines()[-1])["arrays"]
@@ -59,13 +59,13 @@ def test_info_on_gaussians_and_checkpoint(tmp_path: Path) -> None:
     import torch
 
     from langsurf.formats import checkpoint, gaussians
-    from tests.helpers import _data
+    from tests.helpers import gaussian_data
 
-    data = _data(n=5, degree=3, features=("lang",))
+    data = gaussian_data(n=5, degree=3, features=("lang",))
     data.provenance = {"key": "k1", "options": {"iterations": 30}}
     gaussians.write(tmp_path / "stage1.ply", data)
     summary = json.loads(langsurf("info", str(tmp_path / "stage1.ply"), "--json").stdout.splitlines()[-1])
-    assert summary["sh_degree"] == 3 and summary["gaussians"] == 5 and summary["features"] == ["lang"]
+    assert summary["sh_degree"] == 3 and summary["gaussians"] == 5 and summary["features"] == {"lang": 3}
     assert summary["provenance"] == data.provenance
     assert "f_rest_0..44" in summary["vertex"]
     ckpt = checkpoint.Checkpoint(1, 30, {"means": torch.zeros(5, 3)}, 3, {}, {}, checkpoint.rng_state(), {"iterations": 30}, "k1")

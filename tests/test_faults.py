@@ -532,3 +532,17 @@ def test_a_damaged_gaussian_ply_header_is_one_line(tmp_path: Path, bad: str, mes
     path.write_bytes(raw[: len(raw) - 20])  # truncated vertex data
     with pytest.raises(LangsurfError, match="truncated"):
         ply_format.read(path)
+
+
+def test_info_on_a_truncated_ply_is_an_error(tmp_path: Path, monkeypatch, capsys) -> None:
+    """Issue 23 case 11: `info` on a half-truncated PLY used to exit 0 and report every vertex."""
+    path = tmp_path / "stage1.ply"
+    n = 50
+    ply_format.write(path, ply_format.GaussianData(*(np.zeros(s, np.float32) for s in ((n, 3), (n, 3), (n, 0, 3), (n,), (n, 3))),
+                                                   np.tile(np.float32([1, 0, 0, 0]), (n, 1)), {}, {}))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    monkeypatch.setattr(sys, "argv", ["langsurf", "info", str(path)])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and "truncated" in err[0]

@@ -5,20 +5,12 @@ import pytest
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import gaussians as ply_format
-from langsurf.formats.gaussians import GaussianData
-from tests.helpers import graphdeco_ply
-
-
-def _data(n: int = 7, degree: int = 3, features: tuple[str, ...] = (), seed: int = 0) -> GaussianData:
-    rng = np.random.default_rng(seed)
-    k = (degree + 1) ** 2 - 1
-    f = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
-    return GaussianData(f(n, 3), f(n, 3), f(n, k, 3), f(n), f(n, 3), f(n, 4), {name: f(n, 3) for name in features}, {"stage": 1})
+from tests.helpers import gaussian_data, graphdeco_ply
 
 
 @pytest.mark.parametrize("degree,features", [(3, ()), (0, ()), (1, ("lang", "ins"))])
 def test_round_trip(tmp_path: Path, degree: int, features: tuple[str, ...]) -> None:
-    data = _data(degree=degree, features=features)
+    data = gaussian_data(degree=degree, features=features)
     ply_format.write(tmp_path / "g.ply", data)
     back = ply_format.read(tmp_path / "g.ply")
     assert back.sh_degree == degree
@@ -32,7 +24,7 @@ def test_round_trip(tmp_path: Path, degree: int, features: tuple[str, ...]) -> N
 
 @pytest.mark.parametrize("dtype", ["<f4", ">f4", "<f8"])
 def test_reads_graphdeco_layout(tmp_path: Path, dtype: str) -> None:
-    data = _data(degree=3)
+    data = gaussian_data(degree=3)
     graphdeco_ply(tmp_path / "point_cloud.ply", data, dtype, extra=["filter_3D"])
     back = ply_format.read(tmp_path / "point_cloud.ply")
     np.testing.assert_allclose(back.sh_rest, data.sh_rest, rtol=1e-6)  # same channel-major regrouping
@@ -41,7 +33,7 @@ def test_reads_graphdeco_layout(tmp_path: Path, dtype: str) -> None:
 
 
 def test_written_layout_is_graphdeco_order(tmp_path: Path) -> None:
-    data = _data(n=3, degree=1)
+    data = gaussian_data(n=3, degree=1)
     ply_format.write(tmp_path / "g.ply", data)
     raw = (tmp_path / "g.ply").read_bytes()
     header, body = raw.split(b"end_header\n")
@@ -57,7 +49,7 @@ def test_written_layout_is_graphdeco_order(tmp_path: Path) -> None:
 def test_other_tools_open_it(tmp_path: Path) -> None:
     import trimesh
 
-    data = _data(n=11)
+    data = gaussian_data(n=11)
     ply_format.write(tmp_path / "g.ply", data)
     cloud = trimesh.load(tmp_path / "g.ply")
     np.testing.assert_allclose(np.asarray(cloud.vertices), data.means, rtol=1e-6)
@@ -71,7 +63,7 @@ def test_missing_properties_are_named(tmp_path: Path) -> None:
 
 
 def test_truncated_and_not_ply(tmp_path: Path) -> None:
-    data = _data()
+    data = gaussian_data()
     ply_format.write(tmp_path / "g.ply", data)
     raw = (tmp_path / "g.ply").read_bytes()
     (tmp_path / "t.ply").write_bytes(raw[:-10])

@@ -17,12 +17,13 @@ from langsurf.cli.main import app
 from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import hcam as hcam_format
 from langsurf.formats.common import file_digest
-from langsurf.formats.hcam import Hcam, HcamImage
+from langsurf.formats.hcam import Hcam
 from langsurf.models import relevancy as rel
 from langsurf.models.palette import PaletteEncoder
 from langsurf.stages import extract_hcam as stage
 from langsurf.stages.extract_hcam import ExtractHcamConfig, pool_masks, run_extract_hcam
 from tests.scenes import OBJECTS, toy_image, toy_scene
+from tests.helpers import hcam_image
 
 def segment_miou(hcam: Hcam, gts: list[np.ndarray], encoder: PaletteEncoder) -> float:
     """LangSplat's 2D mIoU of every object category over the images: relevancy of the pooled features painted
@@ -132,14 +133,8 @@ def test_segment_relevancy_paints_segments() -> None:
 # --- format -----------------------------------------------------------------------------------------------------
 
 
-def _image(name: str = "a.png", m: int = 2, d: int = 4) -> HcamImage:
-    feats = np.eye(m, d, dtype=np.float32)
-    seg = np.array([[0, 1, -1]], np.int32)
-    return HcamImage(name, "d" * 64, {lv: seg for lv in "sml"}, {lv: feats for lv in "sml"})
-
-
 def test_format_round_trip(tmp_path: Path) -> None:
-    h = Hcam("palette", "classic", 4, [_image("a.png"), _image("b.png")], {"scene": "x"}, {"encoder": "palette"})
+    h = Hcam("palette", "classic", 4, [hcam_image("a.png"), hcam_image("b.png")], {"scene": "x"}, {"encoder": "palette"})
     hcam_format.write(tmp_path / "hcam.h5", h)
     r = hcam_format.read(tmp_path / "hcam.h5")
     assert [i.name for i in r.images] == ["a.png", "b.png"] and r.dim == 4 and r.options == {"encoder": "palette"}
@@ -151,19 +146,19 @@ def test_format_round_trip(tmp_path: Path) -> None:
 
 
 def test_format_rejects_inconsistent_data(tmp_path: Path) -> None:
-    bad = _image()
+    bad = hcam_image()
     bad.seg = {lv: np.array([[0, 5, -1]], np.int32) for lv in "sml"}
     with pytest.raises(LangsurfError, match="indexes past"):
         hcam_format.write(tmp_path / "hcam.h5", Hcam("palette", "classic", 4, [bad]))
     assert not (tmp_path / "hcam.h5").exists()
-    unnormalised = _image()
+    unnormalised = hcam_image()
     unnormalised.features = {lv: 2 * np.eye(2, 4, dtype=np.float32) for lv in "sml"}
     with pytest.raises(LangsurfError, match="L2-normalised"):
         hcam_format.write(tmp_path / "hcam.h5", Hcam("palette", "classic", 4, [unnormalised]))
 
 
 def test_format_rejects_tampered_file(tmp_path: Path) -> None:
-    hcam_format.write(tmp_path / "hcam.h5", Hcam("palette", "classic", 4, [_image()]))
+    hcam_format.write(tmp_path / "hcam.h5", Hcam("palette", "classic", 4, [hcam_image()]))
     with h5py.File(tmp_path / "hcam.h5", "r+") as f:
         del f["images/00000/feat_m"]
     with pytest.raises(LangsurfError, match="corrupt"):
@@ -171,7 +166,7 @@ def test_format_rejects_tampered_file(tmp_path: Path) -> None:
 
 
 def test_check_images_names_the_mismatch() -> None:
-    h = Hcam("palette", "classic", 4, [_image("a.png")])
+    h = Hcam("palette", "classic", 4, [hcam_image("a.png")])
     hcam_format.check_images(h, {"a.png": "d" * 64})
     with pytest.raises(LangsurfError, match="other images.*changed a.png"):
         hcam_format.check_images(h, {"a.png": "e" * 64})

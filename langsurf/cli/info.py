@@ -88,6 +88,7 @@ def _ply_info(path: Path) -> dict[str, Any]:
     from langsurf.formats import gaussians, ply
 
     header = ply.read_header(path)
+    ply.check_complete(path, header)
     out: dict[str, Any] = {"format": f"ply {header.fmt}"}
     for e in header.elements:
         out[e.name] = f"{e.count} x [{_compact([p for p, _ in e.properties])}]"
@@ -99,7 +100,7 @@ def _ply_info(path: Path) -> dict[str, Any]:
         out["gaussians"] = vertex.count
         degree = gaussians.sh_degree_of(header)
         out["sh_degree"] = "f_rest properties form no SH degree" if degree is None else degree
-        out["features"] = [f for f in gaussians.FEATURES if f"{f}_0" in names]
+        out["features"] = {f: len(cols) for f in gaussians.FEATURES if (cols := gaussians.feature_columns_in(names, f))}
         prov = gaussians.read_provenance(path)
         out["provenance"] = prov if prov else f"unknown (no matching {gaussians.provenance_path(path).name} beside it)"
     return out

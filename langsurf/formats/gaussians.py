@@ -96,7 +96,7 @@ def feature_columns(feat: str, width: int) -> list[str]:
     return [f"{feat}_{i}" for i in range(width)]
 
 
-def _present_columns(present: set[str], feat: str) -> list[str]:
+def feature_columns_in(present: set[str], feat: str) -> list[str]:
     """The columns of `feat` in a header's properties `present` (none: [])."""
     levelled = feature_columns(feat, LATENT_DIM * len(LEVELS))
     if feat == "lang" and all(name in present for name in levelled):
@@ -209,7 +209,7 @@ def read(path: str | os.PathLike) -> GaussianData:
 
     features = {}
     for feat in FEATURES:
-        if names := _present_columns(present, feat):
+        if names := feature_columns_in(present, feat):
             features[feat] = cols(*names)
     rest = cols(*[f"f_rest_{i}" for i in range(3 * k_rest)]) if k_rest else np.zeros((n, 0), np.float32)
     data = GaussianData(

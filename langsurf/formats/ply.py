@@ -110,6 +110,19 @@ def read_vertices(path: str | os.PathLike, header: Header) -> np.ndarray:
     raise LangsurfError(f"{path}: PLY has no vertex element")
 
 
+def check_complete(path: str | os.PathLike, header: Header) -> None:
+    """A LangsurfError when a binary PLY's file is shorter than its elements before any list property need."""
+    if header.fmt == "ascii":
+        return
+    needed = header.data_offset
+    for element in header.elements:
+        if any(t == "list" for _, t in element.properties):
+            break
+        needed += np.dtype([(p, t) for p, t in element.properties]).itemsize * element.count
+    if Path(path).stat().st_size < needed:
+        raise LangsurfError(f"{path}: PLY is truncated: its header promises {needed} bytes, the file has {Path(path).stat().st_size}")
+
+
 def _binary_vertices(path: Path, offset: int, element: Element, dtype: np.dtype) -> np.ndarray:
     needed = dtype.itemsize * element.count
     if path.stat().st_size - offset < needed:
