@@ -1,9 +1,11 @@
 """`langsurf run DATA`: every stage in order, each skipped when up to date, then the report.
 
-Steps (`STEPS`, in order): colmap -> extract-hcam -> fit-autoencoder -> train 1 -> render (stage-1 renders
+Steps (`STEPS`, in order): colmap -> extract-hcam -> fit-autoencoder -> train 1, 2, 3 -> render (stage-1 renders
 against the photos) -> query (the 2D answer of each `--text`; on a `langsurf synth` scene its categories by
-default) -> export-mesh -> report (DATA/report/index.html). Stages this version does not have yet are listed in
-`PLANNED` and reported as skipped; adding one is one line in STEPS.
+default) -> query 3D / remove (per text: the selected Gaussians DATA/query/<text>.ply, the scene without them
+DATA/query/<text>_removed.ply, renders of both for the report) -> evaluate (where the synth ground truth
+DATA/gt/points.ply and gt/scene.json exist, gt/labels/ too for 2D; skipped elsewhere) -> export-mesh -> report
+(DATA/report/index.html). Adding a step is one line in STEPS.
 
 Up to date: colmap, extract-hcam, fit-autoencoder and train keep their own key (inputs' digests + options) in
 their artifact and return at once when it matches. The other steps are keyed here: the digests of their input
@@ -33,18 +35,22 @@ from langsurf import report, scene_folder
 from langsurf.errors import Interrupted, LangsurfError, listing
 from langsurf.formats.common import atomic_path, file_digest
 from langsurf.progress import Progress, no_progress
+from langsurf.field import field_ply
 from langsurf.stages.colmap import ColmapConfig, run_colmap
+from langsurf.stages.edit import EditConfig, EditPaths, run_edit
+from langsurf.stages.evaluate import EvaluateConfig, EvaluatePaths, run_evaluate
 from langsurf.stages.export_mesh import ExportMeshConfig, ExportMeshPaths, newest_stage_ply, run_export_mesh
 from langsurf.stages.extract_hcam import ExtractHcamConfig, run_extract_hcam
 from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoencoder
-from langsurf.stages.query import QueryConfig, QueryPaths, run_query
+from langsurf.stages.query import Query3DConfig, Query3DPaths, QueryConfig, QueryPaths, run_query, run_query_3d
 from langsurf.stages.render import RenderConfig, RenderPaths, run_render
-from langsurf.stages.train import TrainConfig, TrainPaths, run_train
+from langsurf.stages.train import Stage2Config, Stage3Config, TrainConfig, TrainPaths, run_train
 
 RECORD = "run.json"
 REPORT_DIR = report.FOLDER
 MESH = "mesh.ply"
-PLANNED = ("train 2", "train 3", "query 3D / remove", "evaluate")  # not in this version: skipped with a note
+QUERY_DIR = "query"  # DATA/query/<text>.ply and <text>_removed.ply
+GT_POINTS, GT_SCENE, GT_LABELS = "gt/points.ply", "gt/scene.json", "gt/labels"  # written by `langsurf synth`
 
 
 @dataclass
@@ -57,7 +63,7 @@ class RunConfig:
 @dataclass
 class StepResult:
     name: str
-    status: str  # "done", "up to date" or "skipped"
+    status: str  # "done", "up to date" or "skipped" (the step has nothing to work on: its summary says why)
     seconds: float
     summary: dict[str, Any] = field(default_factory=dict)
 
@@ -164,6 +170,43 @@ def _query(c: _Context) -> tuple[bool, dict[str, Any]]:
     return c.keyed("query", [c.scene, hcam], {"texts": texts, **dataclasses.asdict(base)}, work)
 
 
+def _query_3d(c: _Context) -> tuple[bool, dict[str, Any]]:
+    texts, ply, autoencoder = texts_of(c.data, c.config.texts), field_ply(c.data, None), c.data / scene_folder.AUTOENCODER
+    query, remove = c.options("query-3d"), c.options("remove")
+
+    def work() -> dict[str, Any]:
+        answers = {}
+        for i, text in enumerate(texts):
+            c.progress("query 3D / remove", i, len(texts), text=text)
+            stem = report.query_folder(c.data, text)  # DATA/query/<text>
+            figures = report.query_folder(c.data / REPORT_DIR, text)
+            stem.parent.mkdir(parents=True, exist_ok=True)
+            q = run_query_3d(Query3DPaths(c.data, stem.with_suffix(".ply"), ply=ply), dataclasses.replace(query, text=text))
+            answer, removed = (run_edit(EditPaths(c.data, stem.with_name(f"{stem.name}_{suffix}.ply"), ply, render=figures / suffix), dataclasses.replace(remove, text=text, keep_inside=inside))
+                               for suffix, inside in (("extracted", True), ("removed", False)))  # fmt: skip
+            answers[text] = {"selected": q.count, "gaussians": q.gaussians, "level": q.level, "files": [str(f) for f in q.files],
+                             "removed": removed.inside, "removed_ply": str(removed.out) if removed.out else None,
+                             "renders": {"answer": [str(p) for p in answer.renders], "removed": [str(p) for p in removed.renders]}}  # fmt: skip
+        return {"ply": str(ply), "texts": answers}
+
+    return c.keyed("query 3D / remove", [c.scene, ply, autoencoder], {"texts": texts, "query": dataclasses.asdict(query), "remove": dataclasses.asdict(remove)}, work)
+
+
+def _evaluate(c: _Context) -> tuple[bool, dict[str, Any]]:
+    points, categories, labels = c.data / GT_POINTS, c.data / GT_SCENE, c.data / GT_LABELS
+    if not (points.is_file() and categories.is_file()):
+        return True, {"skipped": f"no ground truth ({GT_POINTS} and {GT_SCENE}, as `langsurf synth` writes)"}
+    labels_dir = labels if labels.is_dir() else None
+    ply, config = field_ply(c.data, None), c.options("evaluate")
+    inputs = [ply, c.data / scene_folder.AUTOENCODER, c.data / scene_folder.HCAM, points, categories] + sorted(labels.glob("*.json"))
+
+    def work() -> dict[str, Any]:
+        r = run_evaluate(EvaluatePaths(c.data, points, categories, labels_dir, c.scene, c.data / scene_folder.HCAM, ply), config)
+        return {"rows": r.rows, "overall": r.overall, "markdown": r.markdown()}
+
+    return c.keyed("evaluate", inputs, dataclasses.asdict(config), work)
+
+
 def _export_mesh(c: _Context) -> tuple[bool, dict[str, Any]]:
     ply, config = newest_stage_ply(c.data), c.options("export-mesh")
 
@@ -175,7 +218,7 @@ def _export_mesh(c: _Context) -> tuple[bool, dict[str, Any]]:
 
 
 def _report(c: _Context) -> tuple[bool, dict[str, Any]]:
-    keys = {name: c.record.get(name, {}).get("key") for name in ("render", "query", "export-mesh")}
+    keys = {name: c.record.get(name, {}).get("key") for name in ("render", "query", "query 3D / remove", "evaluate", "export-mesh")}
     steps = {name: dataclasses.asdict(r) for name, r in c.results.items()}
 
     def work() -> dict[str, Any]:
@@ -190,8 +233,12 @@ STEPS: list[tuple[str, Callable[[_Context], tuple[bool, dict[str, Any]]]]] = [
     ("extract-hcam", _extract_hcam),
     ("fit-autoencoder", _fit_autoencoder),
     ("train 1", _train(1)),
+    ("train 2", _train(2)),
+    ("train 3", _train(3)),
     ("render", _render),
     ("query", _query),
+    ("query 3D / remove", _query_3d),
+    ("evaluate", _evaluate),
     ("export-mesh", _export_mesh),
     ("report", _report),
 ]
@@ -200,7 +247,8 @@ STEPS: list[tuple[str, Callable[[_Context], tuple[bool, dict[str, Any]]]]] = [
 # The TOML tables of `--config` and the stage config each one sets (its keys are the dataclass's fields).
 OPTIONS: dict[str, Any] = {
     "colmap": ColmapConfig(), "extract-hcam": ExtractHcamConfig(), "fit-autoencoder": FitAutoencoderConfig(), "train-1": TrainConfig(),
-    "render": RenderConfig(), "query": QueryConfig(text=""), "export-mesh": ExportMeshConfig(),
+    "train-2": Stage2Config(), "train-3": Stage3Config(), "render": RenderConfig(), "query": QueryConfig(text=""),
+    "query-3d": Query3DConfig(text=""), "remove": EditConfig(text=""), "evaluate": EvaluateConfig(), "export-mesh": ExportMeshConfig(),
 }  # fmt: skip
 
 
@@ -233,6 +281,6 @@ def run_pipeline(data: Path, config: RunConfig, progress: Progress = no_progress
         except (KeyboardInterrupt, Interrupted) as e:
             detail = f": {e}" if str(e) else ""
             raise Interrupted(f"`langsurf run` stopped in step {name}{detail}; run `langsurf run {data}` again to continue there") from e
-        c.results[name] = StepResult(name, "up to date" if up_to_date else "done", time.perf_counter() - start, summary)
-    skipped = [StepResult(name, "skipped", 0.0, {"note": "not in this version"}) for name in PLANNED]
-    return RunResult(data, list(c.results.values()) + skipped, data / REPORT_DIR / "index.html")
+        status = "skipped" if "skipped" in summary else "up to date" if up_to_date else "done"
+        c.results[name] = StepResult(name, status, time.perf_counter() - start, summary)
+    return RunResult(data, list(c.results.values()), data / REPORT_DIR / "index.html")

@@ -2,8 +2,9 @@
 its images beside it in DATA/report/ so that the folder opens from the file system or a copy of it.
 
 Sections: the time of each step; the scene and its SfM figures with a few photos; stage-1 renders against
-the photos (PSNR/SSIM), depth and normal; per query the 2D heatmaps and masks over the test views; the mesh
-(a ray-cast preview from the first photo's camera). Steps this version lacks are named with what they need.
+the photos (PSNR/SSIM), depth and normal; per query the 2D heatmaps and masks over the test views, and renders of
+the 3D answer and of the scene after `remove`; the evaluation table; the mesh (a ray-cast preview from the first
+photo's camera).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from langsurf import scene_folder
 from langsurf.formats import mesh as mesh_format
 from langsurf.formats.common import atomic_path
 
-REPORT_VERSION = 1
+REPORT_VERSION = 2
 FOLDER = "report"  # DATA/report
 PHOTOS_SHOWN = 4
 
@@ -113,8 +114,22 @@ def write_report(data: Path, out: Path, steps: dict[str, dict[str, Any]], texts:
             stem = f"{folder}/{scene_folder.flat_name(row['view'])}"
             parts.append(_figure(f"{stem}_overlay.png", f"{row['view']} ({row['level']}, {100 * row['mask_area']:.1f}% of the view)")
                          + _figure(f"{stem}_heatmap.png", "relevancy"))  # fmt: skip
-    parts.append('<p class="note">The 3D answer (selected Gaussians), the scene after `remove` and the evaluation table need '
-                 "`train --stage 2` and the 3D query, which this version does not have yet.</p>")  # fmt: skip
+
+    answers_3d = steps.get("query 3D / remove", {}).get("summary", {}).get("texts", {})
+    if answers_3d:
+        parts.append("<h2>Queries (3D, from the language field)</h2>")
+    for text, answer in answers_3d.items():
+        parts.append(f"<h3>&ldquo;{html.escape(text)}&rdquo;: {answer['selected']} of {answer['gaussians']} Gaussians selected "
+                     f"({html.escape(answer['level'])}), {answer['removed']} removed</h3>")  # fmt: skip
+        for kind, caption in (("answer", "scene | the answer (inside its hull)"), ("removed", "scene | after remove")):
+            parts.append("".join(_figure(Path(p).relative_to(out).as_posix(), f"{Path(p).name.split('_before_after')[0]}: {caption}", 480)
+                                 for p in answer["renders"][kind]))  # fmt: skip
+
+    evaluation = steps.get("evaluate", {}).get("summary", {})
+    if "rows" in evaluation:
+        rows = [*evaluation["rows"], evaluation["overall"]]
+        cols = list(dict.fromkeys(k for r in rows for k in r))
+        parts.append("<h2>Evaluation (against DATA/gt)</h2>" + _table(cols, [[r.get(k, "") for k in cols] for r in rows]))
 
     mesh_step = steps.get("export-mesh", {}).get("summary", {})
     if mesh_step:

@@ -19,7 +19,7 @@ from langsurf.errors import Interrupted, LangsurfError
 from langsurf.synth import SynthConfig, generate
 
 LANGSURF = [sys.executable, "-c", "from langsurf.cli.main import main; main()"]
-FAST = {"fit-autoencoder": {"epochs": 2}, "train-1": {"iterations": 40}}
+FAST = {"fit-autoencoder": {"epochs": 2}, "train-1": {"iterations": 40}, "train-2": {"iterations": 20}, "train-3": {"iterations": 10}}
 
 
 class _Images(HTMLParser):
@@ -53,14 +53,17 @@ def ran(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pipeline.RunRes
 
 def test_every_step_runs_and_the_report_shows_them(ran: tuple[Path, pipeline.RunResult]) -> None:
     data, result = ran
-    assert [s.name for s in result.steps] == [name for name, _ in pipeline.STEPS] + list(pipeline.PLANNED)
-    assert [s.status for s in result.steps] == ["done"] * len(pipeline.STEPS) + ["skipped"] * len(pipeline.PLANNED)
-    assert (data / "stage1.ply").is_file() and (data / "mesh.ply").is_file()
+    assert [s.name for s in result.steps] == [name for name, _ in pipeline.STEPS]
+    assert [s.status for s in result.steps] == ["done"] * len(pipeline.STEPS)
+    assert all((data / f"stage{n}.ply").is_file() for n in (1, 2, 3)) and (data / "mesh.ply").is_file()
     sources = check_report(result.report)
     categories = json.loads((data / "gt/scene.json").read_text())["categories"]
     for text in categories:  # the synth scene's categories are queried by default, one overlay per test view
         assert any(src.startswith(f"query/{text}/") and src.endswith("_overlay.png") for src in sources)
     assert "mesh.png" in sources and any(src.endswith("_compare.png") for src in sources)
+    for kind in ("answer", "removed"):  # the 3D answer and the scene after remove, for every query
+        assert {src.split("/")[1] for src in sources if src.startswith("query/") and f"/{kind}/" in src} == set(categories)
+    assert "<h2>Evaluation" in result.report.read_text() and all((data / "query" / f"{t}.ply").is_file() for t in categories)
     page = result.report.read_text()
     assert all(name in page for name, _ in pipeline.STEPS[:-1])  # the time of each step
 
@@ -72,7 +75,7 @@ def test_second_run_does_nothing(ran: tuple[Path, pipeline.RunResult]) -> None:
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.splitlines()[-1])
     assert summary["done"] == 0 and time.perf_counter() - start < 30
-    assert {v["status"] for v in summary["per_step"].values()} == {"up to date", "skipped"}
+    assert {v["status"] for v in summary["per_step"].values()} == {"up to date"}  # the synth scene has every input
 
 
 def _toml(path: Path) -> Path:
@@ -114,7 +117,8 @@ def test_interrupted_training_resumes_on_the_next_run(ran: tuple[Path, pipeline.
     real = pipeline.run_train
     monkeypatch.setattr(pipeline, "run_train", lambda *a, **k: calls.append(k["resume"]) or real(*a, **k))
     again = pipeline.run_pipeline(data, pipeline.RunConfig(options=options))
-    assert calls == [True] and {s.name: s.status for s in again.steps}["train 1"] == "done"
+    assert calls == [True, False, False]  # stage 1 resumes; stages 2 and 3 start afresh from the new stage1.ply
+    assert {s.name: s.status for s in again.steps}["train 1"] == "done"
     assert again.steps[3].summary["iterations"] == 60
 
 

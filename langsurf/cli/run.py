@@ -29,11 +29,14 @@ def run(
         result = run_pipeline(data, RunConfig(texts=text or None, options=options, force=force), progress)
     if not as_json:
         for s in result.steps:
-            note = f"  ({s.summary['note']})" if s.status == "skipped" else ""
+            note = f"  ({s.summary['skipped']})" if s.status == "skipped" else ""
             print(f"  {s.name:<18} {s.status:<11} {s.seconds:8.1f} s{note}")
         if result.did_nothing:
             print("everything is up to date: nothing to do (--force redoes it all)")
     render = next((s.summary for s in result.steps if s.name == "render"), {})
+    evaluation = next((s.summary for s in result.steps if s.name == "evaluate" and "markdown" in s.summary), None)
+    if evaluation and not as_json:
+        print(evaluation["markdown"])
     summary = {
         "test_psnr": render.get("psnr"), "test_ssim": render.get("ssim"), "report": result.report, "steps": len(result.steps), "done": sum(s.status == "done" for s in result.steps),
         "seconds": round(sum(s.seconds for s in result.steps), 2),
@@ -41,5 +44,5 @@ def run(
     if as_json:
         summary["per_step"] = {s.name: {"status": s.status, "seconds": round(s.seconds, 2)} for s in result.steps}
         summary["render"] = render
-        summary["evaluation"] = None  # `langsurf evaluate` is not in this version
+        summary["evaluation"] = evaluation and {"rows": evaluation["rows"], "overall": evaluation["overall"]}
     print_summary("run", summary, as_json)
