@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 import torch
 
+from langsurf import field as field_mod
 from langsurf.errors import LangsurfError
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import mesh as mesh_format
 from langsurf.formats import scene as scene_format
 from langsurf.splat.gaussians import rgb_to_sh
 from langsurf.splat.rasterize import RenderCamera, rasterize
-from langsurf.stages.export_mesh import ExportMeshConfig, ExportMeshPaths, run_export_mesh, unbiased_depth
+from langsurf.stages.export_mesh import ExportMeshConfig, ExportMeshPaths, query_mesh, run_export_mesh, unbiased_depth
 from langsurf.synth.ground_truth import surface_scores
 from tests.scenes import _look_at
 
@@ -138,3 +139,37 @@ def test_surface_scores_known_answer() -> None:
     assert surface_scores(gt + [0.03, 0, 0], gt, tau=0.02).fscore == 0.0
     half = surface_scores(gt[:500], gt, tau=1e-9)  # a perfect half: precision 1, recall 1/2
     assert (half.precision, half.recall) == (1.0, 0.5) and half.fscore == pytest.approx(2 / 3)
+
+
+def _object_mesh(field_folder: Path) -> tuple[mesh_format.Mesh, dict[str, slice]]:
+    """A mesh through the hand-made field's Gaussians: triangles (i, i+1, i+2) within each object's block."""
+    from tests.fields import OBJECTS
+
+    g = ply_format.read(field_folder / "stage3.ply")
+    blocks, start, triangles = {}, 0, []
+    for name, (_, _, count, *_rest) in OBJECTS.items():
+        blocks[name] = slice(start, start + count)
+        triangles += [(i, i + 1, i + 2) for i in range(start, start + count - 2)]
+        start += count
+    return mesh_format.Mesh(g.means + 0.001, np.zeros((len(g.means), 3), np.uint8), np.array(triangles, np.int32)), blocks
+
+
+def test_text_colours_by_relevancy_and_keep_query_keeps_only_the_object(field_folder: Path) -> None:
+    mesh, blocks = _object_mesh(field_folder)
+    fld = field_mod.read_field(field_folder)
+    coloured = query_mesh(mesh, fld, ExportMeshConfig(text="blue"))
+    assert len(coloured.triangles) == len(mesh.triangles)
+    # turbo: high relevancy is red, low is blue
+    assert coloured.colors[blocks["blue"], 0].min() > coloured.colors[blocks["floor"], 0].max()
+    kept = query_mesh(mesh, fld, ExportMeshConfig(text="blue", keep_query=True))
+    b = blocks["blue"]
+    assert len(kept.triangles) == b.stop - b.start - 2 and len(kept.vertices) == b.stop - b.start
+    np.testing.assert_allclose(kept.vertices, mesh.vertices[b])
+    one = query_mesh(mesh, fld, ExportMeshConfig(text="red", keep_query=True, instance="0"))  # the larger red box
+    a = blocks["red_a"]
+    np.testing.assert_allclose(one.vertices, mesh.vertices[a])
+
+
+def test_keep_query_needs_text(tiny_scene: Path, tmp_path: Path) -> None:
+    with pytest.raises(LangsurfError, match="--keep-query .* give --text"):
+        run_export_mesh(ExportMeshPaths(tiny_scene / "scene.h5", tmp_path / "m.ply"), ExportMeshConfig(keep_query=True))

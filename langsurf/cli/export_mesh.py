@@ -25,12 +25,16 @@ def export_mesh(
     keep_clusters: Annotated[float, typer.Option("--keep-clusters", help="Keep connected parts with at least this share of the largest part's triangles (0 = all).")] = _D.keep_clusters,
     views: ViewsOpt = _D.views,
     backend: BackendOpt = _D.backend,
+    text: Annotated[Optional[str], typer.Option("--text", help="Colour the vertices by this query's relevancy (turbo; needs stage 2 or 3).")] = None,
+    keep_query: Annotated[bool, typer.Option("--keep-query", help="With --text: keep only the mesh part near the selected Gaussians.")] = False,
+    instance: Annotated[Optional[str], typer.Option("--instance", help="With --text: best or an instance index (0 = the largest), as in query.")] = None,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Fuse the rendered unbiased depth (PGSR) and colour of the training views into a coloured triangle mesh."""
     paths = ExportMeshPaths(scene=scene or data / scene_folder.SCENE, out=out, ply=ply)
-    config = ExportMeshConfig(voxel_size=voxel_size, sdf_trunc=sdf_trunc, depth_limit=depth_limit, keep_clusters=keep_clusters, views=views, backend=backend)
+    config = ExportMeshConfig(voxel_size=voxel_size, sdf_trunc=sdf_trunc, depth_limit=depth_limit, keep_clusters=keep_clusters, views=views, backend=backend,
+                             text=text, keep_query=keep_query, instance=instance)  # fmt: skip
     with progress_display(quiet) as progress:
         r = run_export_mesh(paths, config, progress)
     summary = {

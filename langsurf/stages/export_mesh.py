@@ -7,6 +7,10 @@ cubes gives the mesh; connected clusters smaller than `keep_clusters` x the larg
 
 Defaults scale to the scene: with R = 1 / scene.scale (the radius the camera centres normalise to), the voxel
 is 2R / 256, the truncation 4 voxels and the depth limit 2R. Pixels with alpha <= 0.5 are not fused.
+
+`--text T` colours each vertex by the relevancy (turbo) of its nearest Gaussian (field.answer on the same PLY,
+which then needs lang_* properties); `--keep-query` keeps only the triangles whose three vertices' nearest
+Gaussians are selected (`--instance` narrows the selection as in `query`).
 """
 
 from __future__ import annotations
@@ -19,6 +23,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from scipy.spatial import cKDTree
+
+from langsurf import field as field_mod
+from langsurf import query3d as q3
 from langsurf import scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import gaussians as ply_format
@@ -47,6 +55,10 @@ class ExportMeshConfig:
     keep_clusters: float = 0.05  # keep connected clusters with at least this share of the largest one's triangles
     views: str = "train"  # the views fused (see scene_folder.select_views)
     backend: str = "auto"
+    text: str | None = None  # colour the vertices by this query's relevancy
+    keep_query: bool = False  # with text: keep only the part near the selected Gaussians
+    instance: str | None = None  # with text: None | best | index, as in `query --instance`
+    threshold: float = q3.DEFAULT_THRESHOLD
 
 
 @dataclass
@@ -130,10 +142,28 @@ def run_export_mesh(paths: ExportMeshPaths, config: ExportMeshConfig, progress: 
     result = mesh_format.Mesh(
         vertices, (np.asarray(mesh.vertex_colors) * 255).round().astype(np.uint8), np.asarray(mesh.triangles, dtype=np.int32), provenance
     )
+    if config.text is not None:
+        result = query_mesh(result, field_mod.read_field(paths.scene.parent, ply), config)
     mesh_format.write(paths.out, result)
     return ExportMeshResult(
         paths.out, ply, len(selected), len(result.vertices), len(result.triangles), voxel, trunc, depth_limit, time.perf_counter() - start
     )
+
+
+def query_mesh(mesh: mesh_format.Mesh, fld: field_mod.Field, config: ExportMeshConfig) -> mesh_format.Mesh:
+    """`mesh` coloured by the relevancy of each vertex's nearest Gaussian to `config.text`; with `keep_query`, only
+    the triangles whose vertices' nearest Gaussians are all selected (unused vertices dropped)."""
+    ans = field_mod.answer(fld, config.text or "", config.threshold, "auto", config.instance)
+    _, nearest = cKDTree(fld.gaussians.means).query(mesh.vertices)  # [V]
+    colors = (scene_folder.turbo(ans.selection.relevancy[nearest][None])[0] * 255).round().astype(np.uint8)
+    provenance = {**mesh.provenance, "query": {"text": config.text, "keep_query": config.keep_query, "instance": ans.instance, "selected": int(ans.mask.sum())}}
+    if not config.keep_query:
+        return mesh_format.Mesh(mesh.vertices, colors, mesh.triangles, provenance)
+    triangles = mesh.triangles[ans.mask[nearest][mesh.triangles].all(axis=1)]
+    if len(triangles) == 0:
+        raise LangsurfError(f"--text {config.text!r} --keep-query: no part of the mesh is near the selected Gaussians; try without --keep-query")
+    used, remapped = np.unique(triangles, return_inverse=True)
+    return mesh_format.Mesh(mesh.vertices[used], colors[used], remapped.reshape(-1, 3).astype(np.int32), provenance)
 
 
 def _check(paths: ExportMeshPaths, config: ExportMeshConfig) -> None:
@@ -142,6 +172,8 @@ def _check(paths: ExportMeshPaths, config: ExportMeshConfig) -> None:
             raise LangsurfError(f"{name} {value}: must be positive (world units), or left out to scale to the scene")
     if not 0 <= config.keep_clusters <= 1:
         raise LangsurfError(f"--keep-clusters {config.keep_clusters}: must be between 0 (keep all) and 1 (the largest only)")
+    if config.keep_query and config.text is None:
+        raise LangsurfError("--keep-query keeps the part that answers --text; give --text too")
     if not paths.out.parent.is_dir():
         raise LangsurfError(f"--out {paths.out}: folder {paths.out.parent} does not exist; create it or choose another path")
     if paths.out.suffix.lower() != ".ply":
