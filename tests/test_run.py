@@ -57,14 +57,18 @@ def test_every_step_runs_and_the_report_shows_them(ran: tuple[Path, pipeline.Run
     assert [s.status for s in result.steps] == ["done"] * len(pipeline.STEPS)
     assert all((data / f"stage{n}.ply").is_file() for n in (1, 2, 3)) and (data / "mesh.ply").is_file()
     sources = check_report(result.report)
+    page = result.report.read_text()
     categories = json.loads((data / "gt/scene.json").read_text())["categories"]
     for text in categories:  # the synth scene's categories are queried by default, one overlay per test view
         assert any(src.startswith(f"query/{text}/") and src.endswith("_overlay.png") for src in sources)
     assert "mesh.png" in sources and any(src.endswith("_compare.png") for src in sources)
-    for kind in ("answer", "removed"):  # the 3D answer and the scene after remove, for every query
-        assert {src.split("/")[1] for src in sources if src.startswith("query/") and f"/{kind}/" in src} == set(categories)
-    assert "<h2>Evaluation" in result.report.read_text() and all((data / "query" / f"{t}.ply").is_file() for t in categories)
-    page = result.report.read_text()
+    answers = {s.name: s.summary for s in result.steps}["query 3D / remove"]["texts"]
+    assert set(answers) == set(categories)
+    found = {t for t, a in answers.items() if a["selected"]}  # this tiny scene's 20 stage-2 iterations may select nothing
+    for kind in ("answer", "removed"):  # the 3D answer and the scene after remove, for every query that selected some
+        assert {src.split("/")[1] for src in sources if src.startswith("query/") and f"/{kind}/" in src} == found
+    assert {t for t in categories if (data / "query" / f"{t}.ply").is_file()} == found
+    assert "<h2>Evaluation" in page and all(f"<td>{t}</td>" in page for t in categories)
     assert all(name in page for name, _ in pipeline.STEPS[:-1])  # the time of each step
 
 
