@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from langsurf import pipeline
+from langsurf import pipeline, report
 from langsurf.errors import Interrupted, LangsurfError
 from langsurf.synth import SynthConfig, generate
 
@@ -65,7 +66,7 @@ def test_every_step_runs_and_the_report_shows_them(ran: tuple[Path, pipeline.Run
     answers = {s.name: s.summary for s in result.steps}["query 3D / remove"]["texts"]
     assert set(answers) == set(categories)
     found = {t for t, a in answers.items() if a["selected"]}  # this tiny scene's 20 stage-2 iterations may select nothing
-    for kind in ("answer", "removed"):  # the 3D answer and the scene after remove, for every query that selected some
+    for kind in ("extracted", "removed"):  # the 3D answer and the scene after remove, for every query that selected some
         assert {src.split("/")[1] for src in sources if src.startswith("query/") and f"/{kind}/" in src} == found
     assert {t for t in categories if (data / "query" / f"{t}.ply").is_file()} == found
     assert "<h2>Evaluation" in page and all(f"<td>{t}</td>" in page for t in categories)
@@ -145,3 +146,19 @@ def test_demo_scene_end_to_end(tmp_path: Path) -> None:
     summary = json.loads(r.stdout.splitlines()[-1])
     assert summary["render"]["psnr"] > 24
     check_report(Path(summary["report"]))
+
+
+def test_report_shows_the_3d_answer_and_the_removal(tiny_scene: Path, field_folder: Path, tmp_path: Path) -> None:
+    """The query 3D / remove step on a field that selects something (the hand-made red boxes), then the report."""
+    data = tmp_path / "scene"
+    shutil.copytree(tiny_scene, data)
+    for name in ("stage3.ply", "autoencoder.h5"):
+        shutil.copy(field_folder / name, data / name)
+    c = pipeline._Context(data, pipeline.RunConfig(texts=["red"]), lambda *a, **k: None)
+    _, summary = pipeline._query_3d(c)
+    red = summary["texts"]["red"]
+    assert red["selected"] == 250 and red["removed"] >= 250 and (data / "query/red.ply").is_file() and (data / "query/red_removed.ply").is_file()
+    steps = {"query 3D / remove": {"name": "query 3D / remove", "status": "done", "seconds": 1.0, "summary": summary}}
+    sources = check_report(report.write_report(data, data / "report", steps, ["red"]))
+    for kind, folder in (("answer", "extracted"), ("removed", "removed")):
+        assert sum(src.startswith(f"query/red/{folder}/") for src in sources) == len(red["renders"][kind]) > 0
