@@ -128,11 +128,11 @@ def _train(stage: int) -> Callable[[_Context], tuple[bool, dict[str, Any]]]:
         # an interrupted run left a checkpoint newer than the PLY: continue from it if it has the same key
         resume = paths.checkpoint.is_file() and (not paths.out.is_file() or paths.checkpoint.stat().st_mtime > paths.out.stat().st_mtime)
         try:
-            r = run_train(paths, config, c.progress, resume=resume and not c.config.force, force=c.config.force)
+            r = run_train(paths, config, c.progress, resume=resume and not c.config.force, force=c.config.force, replace_stale=True)
         except LangsurfError as e:
             if not resume or "checkpoint is from other inputs" not in str(e):
                 raise
-            r = run_train(paths, config, c.progress, force=c.config.force)
+            r = run_train(paths, config, c.progress, force=c.config.force, replace_stale=True)
         return r.up_to_date, {"gaussians": r.gaussians, "iterations": r.iterations, "test_psnr": r.test_psnr, "test_ssim": r.test_ssim}
 
     return step

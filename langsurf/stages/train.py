@@ -19,10 +19,12 @@ __all__ = ["STAGES", "Stage2Config", "Stage3Config", "TrainConfig", "TrainPaths"
 
 
 def run_train(
-    paths: TrainPaths, config: TrainConfig | Stage2Config | Stage3Config, progress: Progress = no_progress, resume: bool = False, force: bool = False
+    paths: TrainPaths, config: TrainConfig | Stage2Config | Stage3Config, progress: Progress = no_progress, resume: bool = False,
+    force: bool = False, replace_stale: bool = False,
 ) -> TrainResult:
-    """Train the stage of `config` (TrainConfig: 1, Stage2Config: 2, Stage3Config: 3)."""
+    """Train the stage of `config` (TrainConfig: 1, Stage2Config: 2, Stage3Config: 3). `replace_stale` (for
+    `langsurf run`): a PLY or checkpoint that langsurf made from other inputs or options is replaced, not refused."""
     if config.stage not in STAGES:
         raise LangsurfError(f"--stage must be one of {', '.join(map(str, STAGES))}, got {config.stage}")
     spec = {1: Stage1, 2: Stage2, 3: Stage3}[config.stage](config)
-    return run_stage(spec, paths, progress, resume, force)
+    return run_stage(spec, paths, progress, resume, force, replace_stale)

@@ -126,8 +126,13 @@ class TrainResult:
 _RECORDED = ("iterations", "seconds", "cpu_seconds", "gaussians", "train_psnr", "test_psnr", "test_ssim", "timing")
 
 
-def run_stage(spec: StageSpec, paths: TrainPaths, progress: Progress = no_progress, resume: bool = False, force: bool = False) -> TrainResult:
-    """Train one stage as `spec` declares; see the module docstring."""
+def run_stage(
+    spec: StageSpec, paths: TrainPaths, progress: Progress = no_progress, resume: bool = False, force: bool = False,
+    replace_stale: bool = False,
+) -> TrainResult:
+    """Train one stage as `spec` declares; see the module docstring. `replace_stale`: replace a PLY (and a
+    checkpoint) that langsurf made from other inputs or options, as `langsurf run` does when an input changed;
+    another tool's PLY is still refused."""
     check_writable(paths.out.parent)  # before the training, not when it first saves
     s = spec.setup(paths)
     key = _key(s.inputs, s.options)
@@ -143,8 +148,9 @@ def run_stage(spec: StageSpec, paths: TrainPaths, progress: Progress = no_progre
         if previous.get("key") == key and "result" in previous:
             return result(True, previous["result"])
         made = "with other inputs or options" if previous else "by another tool"
-        raise LangsurfError(f"{paths.out} exists and was made {made}; pass --force to replace it, or --out to write elsewhere")
-    if paths.checkpoint.is_file() and not force and not resume:
+        if not (replace_stale and previous):
+            raise LangsurfError(f"{paths.out} exists and was made {made}; pass --force to replace it, or --out to write elsewhere")
+    if paths.checkpoint.is_file() and not force and not resume and not replace_stale:
         raise LangsurfError(
             f"{paths.checkpoint}: a checkpoint of an earlier run exists; continue it with --resume, or pass --force to start again"
         )
