@@ -393,7 +393,9 @@ def test_every_writer_survives_a_failed_rename(data: Path, writer: str, fault_at
     with pytest.raises(LangsurfError) as info:
         write()
     message = str(info.value)
-    assert "\n" not in message and message.startswith(f"{path.resolve() if writer == 'folder' else path}: could not be written")
+    # a Gaussian PLY's provenance sidecar is written first, so the failure may name it
+    names = [path.resolve() if writer == "folder" else path] + ([ply_format.provenance_path(path)] if writer == "gaussians" else [])
+    assert "\n" not in message and any(message.startswith(f"{name}: could not be written") for name in names)
     assert os.strerror(fault_at_rename) in message and " free in " in message and "the previous file is unchanged" in message
     assert snapshot(data) == before and not temp_files(data)
 

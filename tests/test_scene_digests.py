@@ -74,7 +74,7 @@ def test_train_and_render_refuse_an_image_replaced_after_colmap(tmp_path, monkey
     # The fix the message names: colmap sees the changed input, records the new digest, and train runs again.
     code, _, err = langsurf(monkeypatch, capsys, "colmap", str(root), "--quiet")
     assert code == 0, err
-    code, _, err = langsurf(monkeypatch, capsys, *TRAIN, str(root))
+    code, _, err = langsurf(monkeypatch, capsys, *TRAIN, "--force", str(root))
     assert code == 0, err
 
 

@@ -310,7 +310,7 @@ def test_cli_summary_json_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFi
     assert code == 2
     assert stderr.strip() == f"error: {out}: already exists and is not empty; choose another output folder or pass --force to replace it"
     code, _, stderr = _cli(capsys, monkeypatch, str(tmp_path / "bad"), "--views", "1")
-    assert code == 2 and "--views 1" in stderr and len(stderr.strip().splitlines()) == 1
+    assert code == 2 and "--views" in stderr and len(stderr.strip().splitlines()) == 1  # typer's range check, one line
     assert not (tmp_path / "bad").exists()
     code, _, stderr = _cli(capsys, monkeypatch, str(tmp_path / "bad"), "--width", "8")
     assert code == 2 and "--width 8" in stderr

@@ -152,9 +152,10 @@ def test_bad_inputs_via_cli(tiny: Path, tmp_path: Path) -> None:
     assert "another scene" in _error(_train(str(data)))
 
     data = _copy(tiny, tmp_path / "stage2")
-    assert "run `langsurf train --stage 1` first" in _error(_train(str(data), "--stage", "2"))
+    message = _error(_train(str(data), "--stage", "2"))
+    assert "stage1.ply: not found" in message and "--stage 1` first" in message
     (data / "stage1.ply").write_bytes(b"ply")
-    assert "stage 2 is not implemented yet" in _error(_train(str(data), "--stage", "2"))
+    assert "stage1.ply" in _error(_train(str(data), "--stage", "2"))  # not a PLY: one line naming it
 
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 12)

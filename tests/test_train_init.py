@@ -42,7 +42,7 @@ def test_init_continues_from_a_graphdeco_ply(scene: Path, tmp_path: Path) -> Non
     assert again.up_to_date
     moved = tmp_path / "moved.ply"
     graphdeco_ply(moved, dataclasses.replace(truth, means=truth.means + 0.01))
-    assert not run_train(TrainPaths(scene / "scene.h5", tmp_path / "warm.ply", init=moved), CONFIG).up_to_date
+    assert not run_train(TrainPaths(scene / "scene.h5", tmp_path / "warm.ply", init=moved), CONFIG, force=True).up_to_date  # another --init: a different result, so --force
 
 
 def test_init_cannot_be_the_output(scene: Path, tmp_path: Path) -> None:

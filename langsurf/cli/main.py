@@ -64,8 +64,9 @@ def main() -> None:
     try:
         code = app(standalone_mode=False)
     except typer.TyperException as e:  # an option or argument click refuses: its usage message
-        e.show()  # type: ignore[attr-defined]  # typer raises its vendored click's ClickException, which has show()
-        _fail(e.format_message(), e.exit_code, as_json)
+        message = " ".join(e.format_message().split())  # one line, as every other bad input
+        print(f"error: {message}; see `langsurf {' '.join(a for a in sys.argv[1:2] if not a.startswith('-'))} --help`".replace("  ", " "), file=sys.stderr)
+        _fail(message, e.exit_code, as_json)
     except LangsurfError as e:
         print(f"error: {e}", file=sys.stderr)
         _fail(str(e), 2, as_json)
