@@ -202,3 +202,19 @@ def test_transforms_json_with_malformed_matrix(tmp_path, monkeypatch, capsys) ->
     meta["frames"][2]["transform_matrix"] = [[1, 0, 0], [0, 1]]
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
     expect_bad_input(monkeypatch, capsys, tmp_path, "frame 2 has a malformed number or matrix")
+
+
+def test_ctrl_c_says_nothing_was_written(tmp_path, monkeypatch, capsys) -> None:
+    from langsurf.stages import colmap as colmap_stage
+
+    make_transforms(tmp_path, np.random.default_rng(0), 3)
+    before = contents(tmp_path)
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(colmap_stage, "_read_sizes", ctrl_c)
+    code, _, err = langsurf(monkeypatch, capsys, "colmap", str(tmp_path), "--quiet")
+    assert code == 130
+    assert err.strip() == f"interrupted: colmap stopped before the end: {tmp_path / 'scene.h5'} was not written (there is none yet); run the same command again"
+    assert contents(tmp_path) == before

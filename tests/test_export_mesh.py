@@ -173,3 +173,18 @@ def test_text_colours_by_relevancy_and_keep_query_keeps_only_the_object(field_fo
 def test_keep_query_needs_text(tiny_scene: Path, tmp_path: Path) -> None:
     with pytest.raises(LangsurfError, match="--keep-query .* give --text"):
         run_export_mesh(ExportMeshPaths(tiny_scene / "scene.h5", tmp_path / "m.ply"), ExportMeshConfig(keep_query=True))
+
+
+def test_ctrl_c_says_nothing_was_written(plane_scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    from langsurf.stages import export_mesh as mesh_stage
+    from tests.helpers import langsurf
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mesh_stage, "render_view", ctrl_c)
+    out = tmp_path / "m.ply"
+    code, _, err = langsurf(monkeypatch, capsys, "export-mesh", str(plane_scene), "--out", str(out), "-q")
+    assert code == 130
+    assert err.strip() == f"interrupted: export-mesh stopped while fusing view 1 of 7: {out} was not written; run the same command again"
+    assert list(tmp_path.iterdir()) == []

@@ -162,3 +162,23 @@ def test_evaluate_2d_reads_the_lerf_labels_and_scores_the_query_masks(scene: Pat
     assert rows[text]["miou"] == pytest.approx(rel.iou(mask, cats[text][0])) and rows[text]["miou"] > 0.5
     assert 0.0 <= result.overall["loc_acc"] <= 1.0 and rows[text]["loc_acc"] == 1.0
     assert polygon_mask(json.loads(labels[0].read_text())["objects"][0]["segmentation"], w, h).any()
+
+
+def test_ctrl_c_says_which_views_are_kept(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    from langsurf import scene_folder
+    from tests.helpers import langsurf
+
+    out, real, calls = tmp_path / "heat", scene_folder.write_png, []
+
+    def ctrl_c_in_view_2(path: Path, rgb: np.ndarray) -> None:
+        calls.append(path)
+        if len(calls) > 3:  # three PNGs per view
+            raise KeyboardInterrupt
+        real(path, rgb)
+
+    monkeypatch.setattr(scene_folder, "write_png", ctrl_c_in_view_2)
+    code, _, err = langsurf(monkeypatch, capsys, "query", str(scene), "--text", _categories(scene)[0], "--heatmaps", str(out), "--views", "all", "-q")
+    assert code == 130
+    assert err.strip() == (f"interrupted: query stopped after 1 of 3 views; their PNGs are in {out}, "
+                           "query.json and query.csv were not updated; run the same command again")
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in calls[:3])

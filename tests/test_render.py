@@ -45,3 +45,24 @@ def test_cli_views_by_index_and_name(tiny: Path, tmp_path: Path) -> None:
     bad = subprocess.run([*LANGSURF, "render", str(tiny), "--ply", str(tiny / "truth.ply"), "--views", "9", "--out", str(tmp_path / "r")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--views: '9'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_ctrl_c_says_which_views_are_kept(tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    from langsurf.stages import render as render_stage
+    from tests.helpers import langsurf
+
+    real, calls = render_stage.render_view, []
+
+    def ctrl_c_in_view_3(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(render_stage, "render_view", ctrl_c_in_view_3)
+    out = tmp_path / "r"
+    code, _, err = langsurf(monkeypatch, capsys, "render", str(tiny), "--ply", str(tiny / "truth.ply"), "--views", "all", "--out", str(out), "--backend", "torch", "-q")
+    assert code == 130
+    assert err.strip() == (f"interrupted: render stopped after 2 of 6 views; their PNGs are in {out}, "
+                           "metrics.csv and metrics.json were not updated; run the same command again")
+    assert sorted(p.name for p in out.glob("*_color.png")) == ["v00_color.png", "v01_color.png"] and not (out / "metrics.json").exists()

@@ -37,7 +37,7 @@ import h5py
 import pycolmap
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import scene as scene_format
 from langsurf.formats.common import file_digest, check_writable, read_json_attr, remove_stale_temps, replace_folder, temp_prefix
 from langsurf.formats.scene import Scene
@@ -125,25 +125,29 @@ def run_colmap(data_dir: Path, config: ColmapConfig, progress: Progress = no_pro
             f"{data_dir}: {SPARSE_DIR} already holds a COLMAP model that SfM would replace; "
             "import it with --from colmap, or pass --force to replace it"
         )
-    sizes = _read_sizes(image_files, progress)
-    with _pycolmap_quiet(), _workspace(data_dir) as work:
-        if source == "photos":
-            imported = _sfm(data_dir, image_files, sizes, config, work, progress)
-        else:
-            imported = IMPORTERS[source].load(data_dir, work)
-            _check_imported(imported, sizes)
-            if len(imported.points_xyz) == 0:
-                imported = _triangulate(imported, config, work, progress)
-            if source in EXPORTED_SOURCES:
-                colmap_model.export(imported, work / UNDISTORTED_DIR)
-        progress("write scene", 0, 1)
-        scene = _scene(imported, data_dir, work, digest)
-        scene.validate(str(scene_path))
-        _install(work / UNDISTORTED_DIR, data_dir / UNDISTORTED_DIR)
-        if source == "photos":
-            _install(work / "sparse", data_dir / SPARSE_DIR)
-        scene_format.write(scene_path, scene, inputs=inputs, options=options)
-        progress("write scene", 1, 1)
+    try:
+        sizes = _read_sizes(image_files, progress)
+        with _pycolmap_quiet(), _workspace(data_dir) as work:
+            if source == "photos":
+                imported = _sfm(data_dir, image_files, sizes, config, work, progress)
+            else:
+                imported = IMPORTERS[source].load(data_dir, work)
+                _check_imported(imported, sizes)
+                if len(imported.points_xyz) == 0:
+                    imported = _triangulate(imported, config, work, progress)
+                if source in EXPORTED_SOURCES:
+                    colmap_model.export(imported, work / UNDISTORTED_DIR)
+            progress("write scene", 0, 1)
+            scene = _scene(imported, data_dir, work, digest)
+            scene.validate(str(scene_path))
+            _install(work / UNDISTORTED_DIR, data_dir / UNDISTORTED_DIR)
+            if source == "photos":
+                _install(work / "sparse", data_dir / SPARSE_DIR)
+            scene_format.write(scene_path, scene, inputs=inputs, options=options)
+            progress("write scene", 1, 1)
+    except KeyboardInterrupt:
+        kept = "the earlier one is unchanged" if scene_path.exists() else "there is none yet"
+        raise Interrupted(f"colmap stopped before the end: {scene_path} was not written ({kept}); run the same command again") from None
     return ColmapResult(
         scene_path, source, imported.found, len(scene.images), len(scene.points_xyz), scene.mean_reprojection_error,
         time.perf_counter() - start, skipped=imported.skipped, notes=imported.notes,

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from langsurf import field as field_mod
 from langsurf import query3d as q3
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import Interrupted, LangsurfError
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats import mesh as mesh_format
 from langsurf.formats.common import file_digest
@@ -116,21 +116,24 @@ def run_export_mesh(paths: ExportMeshPaths, config: ExportMeshConfig, progress: 
     volume = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=voxel, sdf_trunc=trunc, color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8
     )
-    with torch.no_grad():
-        for k, (_, view) in enumerate(selected):
-            cam = view.camera
-            out = render_view(g, cam, data.sh_degree, background, config.backend)
-            depth = unbiased_depth(out, cam).numpy().astype(np.float32)
-            color = (out.color.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
-            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-                o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(depth),
-                depth_scale=1.0, depth_trunc=depth_limit, convert_rgb_to_intensity=False,
-            )
-            K = cam.K.double().numpy()
-            # Open3D puts pixel index u at fx x / z + cx; here pixel u's centre is at u + 0.5.
-            intrinsic = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
-            volume.integrate(rgbd, intrinsic, cam.viewmat.double().numpy())
-            progress("fuse views", k + 1, len(selected))
+    try:
+        with torch.no_grad():
+            for k, (_, view) in enumerate(selected):
+                cam = view.camera
+                out = render_view(g, cam, data.sh_degree, background, config.backend)
+                depth = unbiased_depth(out, cam).numpy().astype(np.float32)
+                color = (out.color.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+                rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                    o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(depth),
+                    depth_scale=1.0, depth_trunc=depth_limit, convert_rgb_to_intensity=False,
+                )
+                K = cam.K.double().numpy()
+                # Open3D puts pixel index u at fx x / z + cx; here pixel u's centre is at u + 0.5.
+                intrinsic = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
+                volume.integrate(rgbd, intrinsic, cam.viewmat.double().numpy())
+                progress("fuse views", k + 1, len(selected))
+    except KeyboardInterrupt:
+        raise Interrupted(f"export-mesh stopped while fusing view {k + 1} of {len(selected)}: {paths.out} was not written; run the same command again") from None
     mesh = _keep_largest_clusters(volume.extract_triangle_mesh(), config.keep_clusters)
     vertices = np.asarray(mesh.vertices, dtype=np.float32)
     if len(mesh.triangles) == 0:

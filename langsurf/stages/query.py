@@ -42,7 +42,7 @@ import torch
 from langsurf import field as field_mod
 from langsurf import query3d as q3
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError, listing
+from langsurf.errors import Interrupted, LangsurfError, listing
 from langsurf.formats import pointcloud
 from langsurf.formats import autoencoder as ae_format
 from langsurf.formats import gaussians as ply_format
@@ -136,24 +136,30 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
 
     result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0)
     written: list[str] = []
-    for k, (split, view) in enumerate(selected):
-        maps, photo_rgb = source.maps(view.name, query, negatives)  # level -> [H, W]; [H, W, 3] in [0, 1]
-        chosen = maps if config.level in ("auto", "max") else {config.level: maps[config.level]}
-        level, heat = rel.best_level(chosen, config.smooth_size, "max" if config.level == "max" else "coarsest")
-        mask = heat > config.threshold  # [H, W] bool
-        if k == 0:
-            result.height, result.width = heat.shape
-        stem = scene_folder.flat_name(view.name)
-        heat_rgb = scene_folder.turbo(heat)
-        overlay = np.where(mask[..., None], 0.4 * photo_rgb + 0.6 * heat_rgb, 0.45 * photo_rgb)
-        for suffix, rgb in zip(PNG_SUFFIXES, (heat_rgb, np.repeat(mask[..., None], 3, axis=2).astype(np.float64), overlay)):
-            scene_folder.write_png(paths.heatmaps / f"{stem}{suffix}", rgb)
-            written.append(f"{stem}{suffix}")
-        result.rows.append({
-            "view": view.name, "split": split, "level": level, "max_relevancy": round(float(maps[level].max()), 4),
-            "mask_area": round(float(mask.mean()), 4), "mask_pixels": int(mask.sum()),
-        })
-        progress("query", k + 1, len(selected), view=view.name)
+    try:
+        for k, (split, view) in enumerate(selected):
+            maps, photo_rgb = source.maps(view.name, query, negatives)  # level -> [H, W]; [H, W, 3] in [0, 1]
+            chosen = maps if config.level in ("auto", "max") else {config.level: maps[config.level]}
+            level, heat = rel.best_level(chosen, config.smooth_size, "max" if config.level == "max" else "coarsest")
+            mask = heat > config.threshold  # [H, W] bool
+            if k == 0:
+                result.height, result.width = heat.shape
+            stem = scene_folder.flat_name(view.name)
+            heat_rgb = scene_folder.turbo(heat)
+            overlay = np.where(mask[..., None], 0.4 * photo_rgb + 0.6 * heat_rgb, 0.45 * photo_rgb)
+            for suffix, rgb in zip(PNG_SUFFIXES, (heat_rgb, np.repeat(mask[..., None], 3, axis=2).astype(np.float64), overlay)):
+                scene_folder.write_png(paths.heatmaps / f"{stem}{suffix}", rgb)
+                written.append(f"{stem}{suffix}")
+            result.rows.append({
+                "view": view.name, "split": split, "level": level, "max_relevancy": round(float(maps[level].max()), 4),
+                "mask_area": round(float(mask.mean()), 4), "mask_pixels": int(mask.sum()),
+            })
+            progress("query", k + 1, len(selected), view=view.name)
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"query stopped after {len(result.rows)} of {len(selected)} views; their PNGs are in {paths.heatmaps}, "
+            "query.json and query.csv were not updated; run the same command again"
+        ) from None
 
     with atomic_path(paths.heatmaps / "query.csv") as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)

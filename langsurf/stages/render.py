@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError, check_range
+from langsurf.errors import Interrupted, LangsurfError, check_range
 from langsurf.formats import gaussians as ply_format
 from langsurf.formats.common import atomic_path, check_writable
 from langsurf.progress import Progress, no_progress
@@ -70,20 +70,26 @@ def run_render(paths: RenderPaths, config: RenderConfig, progress: Progress = no
     g = data_to_gaussians(data)
     result = RenderResult(paths.out_dir)
     paths.out_dir.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad():
-        for k, (split, view) in enumerate(selected):
-            out = render_view(g, view.camera, data.sh_degree, background, config.backend)
-            color = out.color.clamp(0, 1)
-            row = {"view": view.name, "split": split, "psnr": losses.psnr(color, view.image), "ssim": float(losses.ssim(color, view.image))}
-            result.rows.append(row)
-            stem = scene_folder.flat_name(view.name)
-            alpha = out.alpha.numpy()
-            normal = out.normal.numpy() / np.maximum(alpha, 1e-6)[..., None]
-            scene_folder.write_png(paths.out_dir / f"{stem}_color.png", color.numpy())
-            scene_folder.write_png(paths.out_dir / f"{stem}_depth.png", scene_folder.depth_rgb(out.depth.numpy(), alpha))
-            scene_folder.write_png(paths.out_dir / f"{stem}_normal.png", np.where(alpha[..., None] > 0.5, (normal + 1) / 2, 0.0))
-            scene_folder.write_png(paths.out_dir / f"{stem}_compare.png", np.concatenate([view.image.numpy(), color.numpy()], axis=1))
-            progress("render", k + 1, len(selected), psnr=row["psnr"])
+    try:
+        with torch.no_grad():
+            for k, (split, view) in enumerate(selected):
+                out = render_view(g, view.camera, data.sh_degree, background, config.backend)
+                color = out.color.clamp(0, 1)
+                row = {"view": view.name, "split": split, "psnr": losses.psnr(color, view.image), "ssim": float(losses.ssim(color, view.image))}
+                result.rows.append(row)
+                stem = scene_folder.flat_name(view.name)
+                alpha = out.alpha.numpy()
+                normal = out.normal.numpy() / np.maximum(alpha, 1e-6)[..., None]
+                scene_folder.write_png(paths.out_dir / f"{stem}_color.png", color.numpy())
+                scene_folder.write_png(paths.out_dir / f"{stem}_depth.png", scene_folder.depth_rgb(out.depth.numpy(), alpha))
+                scene_folder.write_png(paths.out_dir / f"{stem}_normal.png", np.where(alpha[..., None] > 0.5, (normal + 1) / 2, 0.0))
+                scene_folder.write_png(paths.out_dir / f"{stem}_compare.png", np.concatenate([view.image.numpy(), color.numpy()], axis=1))
+                progress("render", k + 1, len(selected), psnr=row["psnr"])
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"render stopped after {len(result.rows)} of {len(selected)} views; their PNGs are in {paths.out_dir}, "
+            "metrics.csv and metrics.json were not updated; run the same command again"
+        ) from None
     result.psnr = float(np.mean([r["psnr"] for r in result.rows]))
     result.ssim = float(np.mean([r["ssim"] for r in result.rows]))
     with atomic_path(paths.out_dir / "metrics.csv") as tmp, open(tmp, "w", newline="") as f:
