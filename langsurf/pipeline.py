@@ -45,6 +45,7 @@ from langsurf.stages.fit_autoencoder import FitAutoencoderConfig, run_fit_autoen
 from langsurf.stages.query import Query3DConfig, Query3DPaths, QueryConfig, QueryPaths, run_query, run_query_3d
 from langsurf.stages.render import RenderConfig, RenderPaths, run_render
 from langsurf.stages.train import Stage2Config, Stage3Config, TrainConfig, TrainPaths, run_train
+from langsurf.training.loop import CheckpointMismatch
 
 RECORD = "run.json"
 REPORT_DIR = report.FOLDER
@@ -129,8 +130,8 @@ def _train(stage: int) -> Callable[[_Context], tuple[bool, dict[str, Any]]]:
         resume = paths.checkpoint.is_file() and (not paths.out.is_file() or paths.checkpoint.stat().st_mtime > paths.out.stat().st_mtime)
         try:
             r = run_train(paths, config, c.progress, resume=resume and not c.config.force, force=c.config.force, replace_stale=True)
-        except LangsurfError as e:
-            if not resume or "checkpoint is from other inputs" not in str(e):
+        except CheckpointMismatch:
+            if not resume:
                 raise
             r = run_train(paths, config, c.progress, force=c.config.force, replace_stale=True)
         return r.up_to_date, {"gaussians": r.gaussians, "iterations": r.iterations, "test_psnr": r.test_psnr, "test_ssim": r.test_ssim}

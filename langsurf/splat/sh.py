@@ -8,6 +8,7 @@ mirrors `eval_sh` term by term.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -78,3 +79,8 @@ def sh_to_color(degree: int, coeffs: Tensor, means: Tensor, campos: Tensor) -> T
 def rgb_to_sh(rgb: Tensor) -> Tensor:
     """DC coefficient giving colour `rgb` from every direction (inverse of degree-0 `sh_to_color`)."""
     return (rgb - 0.5) / C0
+
+
+def sh_to_rgb(sh_dc: Tensor | np.ndarray) -> Tensor | np.ndarray:
+    """The colour of DC coefficients `sh_dc` (inverse of `rgb_to_sh`; tensors or arrays), unclamped."""
+    return sh_dc * C0 + 0.5

@@ -53,7 +53,7 @@ from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder
 from langsurf.progress import Progress, no_progress
-from langsurf.splat.sh import C0
+from langsurf.splat.sh import sh_to_rgb
 from langsurf.training.common import data_to_gaussians, render_view
 
 EVAL_SPLIT = scene_folder.DEFAULT_EVAL_SPLIT  # test views: those `langsurf train` holds out by default (every 8th)
@@ -292,7 +292,7 @@ class Query3DResult:
 
 def dc_colour(data: field_mod.ply_format.GaussianData) -> np.ndarray:
     """[N, 3] RGB in [0, 1] of the SH DC term (the colour seen from every direction at degree 0)."""
-    return np.clip(data.sh_dc * C0 + 0.5, 0.0, 1.0)
+    return np.clip(sh_to_rgb(data.sh_dc), 0.0, 1.0)
 
 
 def run_query_3d(paths: Query3DPaths, config: Query3DConfig) -> Query3DResult:

@@ -42,6 +42,10 @@ RUNTIME_OPTIONS = ("save_every", "eval_every", "backend")
 TIMED_PHASES = ("render", "loss", "backward", "step", "densify")
 
 
+class CheckpointMismatch(LangsurfError):
+    """--resume with a checkpoint of other inputs, options or stage; `langsurf run` then starts the stage again."""
+
+
 @dataclass
 class TrainPaths:
     scene: Path  # scene.h5; its images are found relative to its folder
@@ -158,7 +162,7 @@ def run_stage(
     if resume:
         ck = ckpt_format.read(paths.checkpoint)
         if ck.key != key or ck.stage != spec.number:
-            raise LangsurfError(
+            raise CheckpointMismatch(
                 f"{paths.checkpoint}: checkpoint is from other inputs or options; resume with the same options, or pass --force without --resume to start again"
             )
         g = Gaussians.from_tensors(ck.params, ck.sh_degree)
