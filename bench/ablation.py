@@ -3,11 +3,13 @@
 Per seed: `langsurf synth` (24 views, 320x240, six objects, one colour used twice), the true poses imported,
 `extract-hcam` (HCAM pooling, and LangSplat's crop pooling in a copy of the folder for "no-hcam"),
 `fit-autoencoder`, `train --stage 1` (shared by every variant), then `train --stage 2` once per variant
-(stage2_<variant>.ply) and `train --stage 3` after the full one. Each variant is scored by
-- 3D: per category, the Gaussians its colour query selects (relevancy of the decoded latents, the level with
-  the highest maximum, threshold below) against the ground-truth labelled surface points (gt/points.ply):
-  precision and recall within tau (0.05 world units), F-score, and the floater share (selected Gaussians
-  farther than tau from that category's surface = 1 - precision); the mean over categories;
+(stage2_<variant>.ply) and `train --stage 3` after the full one. Each variant is scored by `langsurf evaluate`
+(stages/evaluate.py, so `langsurf evaluate DATA --ply stage2_<variant>.ply --points gt/points.ply --categories
+gt/scene.json --labels gt/labels --source field` prints the same figures):
+- 3D: per category, the Gaussians its colour query selects (field.answer: query3d's level rule and threshold)
+  against the ground-truth labelled surface points (gt/points.ply): precision and recall within tau (0.05 world
+  units), F-score, and the floater share (selected Gaussians farther than tau from that category's surface =
+  1 - precision); the mean over categories;
 - 2D: the rendered field (latents rendered at the labelled views, decoded per pixel) with LangSplat's protocol
   (smooth, best level, min-max normalise, 0.4) against the ground-truth category masks: mIoU and LERF
   localisation accuracy;
@@ -36,20 +38,19 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from langsurf.formats import autoencoder as ae_format
+from langsurf import query3d as q3
+from langsurf.field import answer, read_field
 from langsurf.formats import gaussians as ply_format
-from langsurf.models import relevancy as rel
-from langsurf.models.base import LEVELS
-from langsurf.models.registry import make_encoder
+from langsurf.formats import ply
 from langsurf.splat import geometry
-from langsurf.synth import rle_decode
+from langsurf.stages.evaluate import EvaluateConfig, EvaluatePaths, run_evaluate
 from langsurf.training.common import data_to_gaussians, render_view
 from langsurf.training.loop import TrainPaths, run_stage
 from langsurf.training.stage2 import Stage2, Stage2Config
 from langsurf.training.stage3 import Stage3, Stage3Config
 from langsurf.scene_folder import load_views, read_scene, split_views
 
-TAU = 0.05  # world units (metres in the synthetic scenes)
+TAU = q3.TAU  # world units (metres in the synthetic scenes)
 VARIANTS = {
     "full": {},
     "no-geo": {"geometry": False},
@@ -114,91 +115,19 @@ def train_stage3(data: Path, stage2: Path, iterations: int | None) -> tuple[Path
 
 
 def read_points(path: Path) -> np.ndarray:
-    """The structured vertices of synth's gt/points.ply (binary little-endian, scalar properties)."""
-    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "short": "<i2", "uint": "<u4"}
-    with open(path, "rb") as f:
-        fields, count = [], 0
-        while (line := f.readline().decode("ascii").strip()) != "end_header":
-            if line.startswith("element vertex"):
-                count = int(line.split()[2])
-            elif line.startswith("property"):
-                _, kind, name = line.split()
-                fields.append((name, types[kind]))
-        return np.frombuffer(f.read(), dtype=np.dtype(fields), count=count)
+    """The structured vertices of synth's gt/points.ply (x y z, label, instance)."""
+    return ply.read_vertices(path, ply.read_header(path))
 
 
-def f_score(selected: np.ndarray, truth: np.ndarray, tau: float = TAU) -> dict[str, float]:
-    """Precision (selected [S, 3] within tau of a truth point [T, 3]), recall (truth within tau of a selected
-    point), F-score and floater share (1 - precision)."""
-    if len(selected) == 0 or len(truth) == 0:
-        return {"f": 0.0, "precision": 0.0, "recall": 0.0, "floaters": 0.0, "selected": int(len(selected))}
-    p = float((cKDTree(truth).query(selected)[0] <= tau).mean())
-    r = float((cKDTree(selected).query(truth)[0] <= tau).mean())
-    return {"f": 0.0 if p + r == 0 else 2 * p * r / (p + r), "precision": p, "recall": r, "floaters": 1.0 - p, "selected": int(len(selected))}
-
-
-def decode_levels(ae, lang: np.ndarray) -> dict[str, np.ndarray]:  # [..., 9] -> level -> [..., D]
-    with torch.no_grad():
-        flat = torch.from_numpy(np.ascontiguousarray(lang.reshape(-1, 9), dtype=np.float32))
-        return {lv: ae.model.decode(flat[:, 3 * i : 3 * i + 3]).numpy().reshape(*lang.shape[:-1], -1) for i, lv in enumerate(LEVELS)}
-
-
-def select_gaussians(features: dict[str, np.ndarray], opacities: np.ndarray, query: np.ndarray, negatives: np.ndarray,
-                     threshold: float) -> tuple[np.ndarray, str, np.ndarray]:
-    """(selected mask [N], level, relevancy [N]): the level whose (opaque) Gaussians reach the highest relevancy,
-    and its Gaussians above `threshold`."""
-    opaque = opacities > 0.1
-    r = {lv: rel.relevancy(f, query, negatives) for lv, f in features.items()}
-    level = max(r, key=lambda lv: float(np.percentile(r[lv][opaque], 99.9)) if opaque.any() else 0.0)
-    return (r[level] > threshold) & opaque, level, r[level]
-
-
-def evaluate_3d(ply: Path, data: Path, ae, encoder, threshold: float) -> dict:
-    scene = json.loads((data / "gt" / "scene.json").read_text())
-    pts = read_points(data / "gt" / "points.ply")
-    g = ply_format.read(ply)
-    feats = decode_levels(ae, g.features["lang"])
-    opac = 1 / (1 + np.exp(-g.opacity_logits))
-    negatives = rel.negative_embeddings(encoder)
-    rows = {}
-    for k, cat in enumerate(scene["categories"]):
-        sel, level, _ = select_gaussians(feats, opac, encoder.encode_text(cat), negatives, threshold)
-        truth = np.stack([pts["x"], pts["y"], pts["z"]], 1)[pts["label"] == k]
-        rows[cat] = {**f_score(g.means[sel], truth), "level": level}
-    mean = {key: float(np.mean([r[key] for r in rows.values()])) for key in ("f", "precision", "recall", "floaters")}
-    return {"per_category": rows, **mean}
-
-
-def _labelled(data: Path):
-    scene = read_scene(data / "scene.h5")
-    views, _ = load_views(data / "scene.h5", scene, 1)
-    meta = json.loads((data / "gt" / "scene.json").read_text())
-    labelled = {v["name"] for v in meta["views"] if v["labelled"]}
-    return [v for v in views if v.name in labelled], views, scene, meta
-
-
-def evaluate_2d(ply: Path, data: Path, ae, encoder) -> dict:
-    views, _, _, meta = _labelled(data)
-    g = data_to_gaussians(ply_format.read(ply))
-    negatives = rel.negative_embeddings(encoder)
-    ious, hits = [], []
-    for v in views:
-        labels = json.loads((data / "gt" / "labels" / (Path(v.name).stem + ".json")).read_text())
-        with torch.no_grad():
-            out = render_view(g, v.camera, g.sh_degree, torch.zeros(3), "auto", channels=g.params["lang"])
-        feats = decode_levels(ae, out.channels.numpy())
-        for k, cat in enumerate(meta["categories"]):
-            objs = [o for o in labels["objects"] if o["category_id"] == k]
-            if not objs:
-                continue
-            gt = np.zeros((v.camera.height, v.camera.width), bool)
-            for o in objs:
-                gt |= rle_decode(o["rle"]).astype(bool)
-            maps = {lv: rel.relevancy(f, encoder.encode_text(cat), negatives) for lv, f in feats.items()}
-            mask, level = rel.predict_mask(maps, rel.SMOOTH_SIZE)
-            ious.append(rel.iou(mask, gt))
-            hits.append(rel.localisation_hit(maps[level], np.array([o["bbox"] for o in objs])))
-    return {"miou": float(np.mean(ious)), "loc_acc": float(np.mean(hits)), "prompts": len(ious)}
+def evaluate(ply_path: Path, data: Path, autoencoder: Path, threshold: float) -> dict:
+    """`langsurf evaluate` on the variant's PLY: 3D against gt/points.ply, 2D from the rendered field at gt/labels."""
+    paths = EvaluatePaths(data, points=data / "gt" / "points.ply", categories=data / "gt" / "scene.json", labels=data / "gt" / "labels",
+                          ply=ply_path, autoencoder=autoencoder)  # fmt: skip
+    result = run_evaluate(paths, EvaluateConfig(threshold=threshold, source="field"))
+    o = result.overall
+    return {"3d": {"f": o["fscore"], "precision": o["precision"], "recall": o["recall"], "floaters": o["floater_share"],
+                   "per_category": {r["query"]: r for r in result.rows}},
+            "2d": {"miou": o["miou"], "loc_acc": o["loc_acc"]}}  # fmt: skip
 
 
 def evaluate_geometry(ply: Path, data: Path) -> dict:
@@ -220,23 +149,20 @@ def evaluate_geometry(ply: Path, data: Path) -> dict:
     return {"normal_deg": float(np.median(np.concatenate(angles))), "depth_err": float(np.median(np.concatenate(errors)))}
 
 
-def evaluate_instances(ply3: Path, data: Path, ae, encoder, threshold: float, dmin: float) -> list[dict]:
+def evaluate_instances(ply3: Path, data: Path, autoencoder: Path, threshold: float, dmin: float) -> list[dict]:
     meta = json.loads((data / "gt" / "scene.json").read_text())
     pts = read_points(data / "gt" / "points.ply")
     xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)
-    g = ply_format.read(ply3)
-    ins = g.features["ins"]
-    feats = decode_levels(ae, g.features["lang"])
-    opac = 1 / (1 + np.exp(-g.opacity_logits))
-    negatives = rel.negative_embeddings(encoder)
+    fld = read_field(data, ply3, autoencoder)
+    ins = fld.gaussians.features["ins"]
     rows = []
     for k, cat in enumerate(meta["categories"]):
         objects = [o["id"] for o in meta["instances"] if o["category_id"] == k]
         if len(objects) != 2:
             continue
-        owner = _nearest_instance(g.means, xyz, pts["instance"], objects)
+        owner = _nearest_instance(fld.gaussians.means, xyz, pts["instance"], objects)
         means = [ins[owner == o].mean(0) for o in objects]
-        sel, _, _ = select_gaussians(feats, opac, encoder.encode_text(cat), negatives, threshold)
+        sel = answer(fld, cat, threshold).mask
         labels = _two_means(ins[sel])
         ious = []
         for o in objects:  # best matching cluster for each object, over the selected Gaussians
@@ -271,19 +197,16 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def run_seed(seed: int, args: argparse.Namespace) -> dict:
     data = prepare(seed, args.work, args.views, args.stage1_iterations)
-    ae = ae_format.read(data / "autoencoder.h5")
-    encoder = make_encoder("palette")
     result: dict = {"seed": seed, "stage1": evaluate_geometry(data / "stage1.ply", data), "variants": {}}
     for variant in args.variants:
         where = prepare_crop(data) if variant == "no-hcam" else data
-        ply, timing = train_stage2(where, variant, args.stage2_iterations)
-        v_ae = ae if variant != "no-hcam" else ae_format.read(where / "autoencoder.h5")
-        row = {"train": timing, "3d": evaluate_3d(ply, data, v_ae, encoder, args.threshold), "2d": evaluate_2d(ply, data, v_ae, encoder)}
+        ply_path, timing = train_stage2(where, variant, args.stage2_iterations)
+        row = {"train": timing, **evaluate(ply_path, data, where / "autoencoder.h5", args.threshold)}
         if variant in ("full", "no-geo"):
-            row["geometry"] = evaluate_geometry(ply, data)
+            row["geometry"] = evaluate_geometry(ply_path, data)
         if variant == "full" and not args.no_stage3:
-            ply3, t3 = train_stage3(data, ply, args.stage3_iterations)
-            row["stage3"] = {"train": t3, "instances": evaluate_instances(ply3, data, ae, encoder, args.threshold, Stage3Config.dmin)}
+            ply3, t3 = train_stage3(data, ply_path, args.stage3_iterations)
+            row["stage3"] = {"train": t3, "instances": evaluate_instances(ply3, data, data / "autoencoder.h5", args.threshold, Stage3Config.dmin)}
         result["variants"][variant] = row
         print(json.dumps({"seed": seed, "variant": variant, **{k: row[k] for k in row if k != "train"}}, default=float), flush=True)
     return result
@@ -319,7 +242,7 @@ def main() -> None:
     ap.add_argument("--stage2-iterations", type=int, default=None)
     ap.add_argument("--stage3-iterations", type=int, default=None)
     ap.add_argument("--no-stage3", action="store_true")
-    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--threshold", type=float, default=q3.DEFAULT_THRESHOLD)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)

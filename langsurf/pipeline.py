@@ -165,10 +165,13 @@ def _query(c: _Context) -> tuple[bool, dict[str, Any]]:
         answers = {}
         for text in texts:
             r = run_query(QueryPaths(c.scene, hcam, report.query_folder(c.data / REPORT_DIR, text)), dataclasses.replace(base, text=text, force=True), c.progress)
-            answers[text] = {"max_relevancy": r.max_relevancy, "levels": r.levels, "views": r.rows}
+            answers[text] = {"max_relevancy": r.max_relevancy, "levels": r.levels, "views": r.rows, "source": r.source}
         return {"texts": answers}
 
-    return c.keyed("query", [c.scene, hcam], {"texts": texts, **dataclasses.asdict(base)}, work)
+    # with a stage-2/3 PLY the maps come from the field (query's --source auto), so it is an input too
+    field_inputs = [p for p in (c.data / scene_folder.stage_ply(n) for n in (3, 2)) if p.is_file()][:1]
+    inputs = [c.scene, hcam, *field_inputs, *([c.data / scene_folder.AUTOENCODER] if field_inputs else [])]
+    return c.keyed("query", inputs, {"texts": texts, **dataclasses.asdict(base)}, work)
 
 
 def _query_3d(c: _Context) -> tuple[bool, dict[str, Any]]:

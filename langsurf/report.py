@@ -104,7 +104,8 @@ def write_report(data: Path, out: Path, steps: dict[str, dict[str, Any]], texts:
             parts.append(_figure(f"{stem}_compare.png", "photo | render", 480) + _figure(f"{stem}_depth.png", "depth") + _figure(f"{stem}_normal.png", "normal"))
 
     answers = steps.get("query", {}).get("summary", {}).get("texts", {})
-    parts.append("<h2>Queries (2D, from hcam.h5)</h2>")
+    sources = {a.get("source", "hcam") for a in answers.values()}
+    parts.append(f"<h2>Queries (2D, from {'the language field rendered at the views' if sources == {'field'} else 'hcam.h5'})</h2>")
     if not answers:
         parts.append('<p class="note">No query: pass --text to `langsurf run`.</p>')
     for text, answer in answers.items():

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from langsurf.cli.common import DataArg, JsonOpt, SceneOpt, print_summary
-from langsurf.cli.query import AutoencoderOpt, PlyOpt
+from langsurf.cli.query import AutoencoderOpt, PlyOpt, SourceOpt
 from langsurf.stages.evaluate import EvaluateConfig, EvaluatePaths, run_evaluate
 
 _D = EvaluateConfig()
@@ -24,14 +24,15 @@ def evaluate(
     ply: PlyOpt = None,
     autoencoder: AutoencoderOpt = None,
     scene: SceneOpt = None,
-    hcam: Annotated[Optional[Path], typer.Option("--hcam", help="2D: hcam.h5 whose segment features give the relevancy maps (default DATA/hcam.h5).")] = None,
+    source: SourceOpt = _D.source,
+    hcam: Annotated[Optional[Path], typer.Option("--hcam", help="2D with --source hcam: hcam.h5 whose segment features give the relevancy maps (default DATA/hcam.h5).")] = None,
     csv_out: Annotated[Optional[Path], typer.Option("--csv", help="Also write the table as CSV.")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Score the queries of the labels: 3D precision, recall, F-score at tau and floater share of the selected
     Gaussians; 2D mIoU and localisation accuracy. A markdown table per query and overall."""
     paths = EvaluatePaths(data, points, categories, labels, scene, hcam, ply, autoencoder, csv_out)
-    result = run_evaluate(paths, EvaluateConfig(tau=tau, threshold=threshold))
+    result = run_evaluate(paths, EvaluateConfig(tau=tau, threshold=threshold, source=source))
     if as_json:
         print_summary("evaluate", {"rows": result.rows, "overall": result.overall}, True)
     else:

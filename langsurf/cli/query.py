@@ -4,12 +4,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
 from langsurf import scene_folder
 from langsurf.cli.common import DataArg, JsonOpt, Level, QuietOpt, SceneOpt, ViewsOpt, print_summary, print_view_rows, progress_display
+from langsurf.relevancy_maps import SOURCES
 from langsurf.stages.query import Query3DConfig, Query3DPaths, QueryConfig, QueryPaths, run_query, run_query_3d
 
 _D = QueryConfig(text="")
@@ -24,6 +25,10 @@ ThresholdOpt = Annotated[
 InstanceOpt = Annotated[
     Optional[str],
     typer.Option("--instance", help="3D: cluster the answer by instance features (stage 3): best (highest relevancy), all (one PLY per instance), or an index (0 = the largest)."),
+]
+SourceOpt = Annotated[
+    Literal[SOURCES],
+    typer.Option("--source", help="2D maps: auto (the language field of the newest stage3.ply/stage2.ply rendered at the views when one exists, else hcam.h5), field, or hcam (hcam.h5's segment features: before 3D training)."),
 ]
 LevelOpt = Annotated[Level, typer.Option("--level", help="Level: auto (2D: the coarsest level whose relevancy is about the highest; 3D: the level with the highest mean of its 64 highest relevancies), max (LangSplat's rule, made for CLIP: the highest; in 3D as auto), s, m or l.")]
 
@@ -43,7 +48,7 @@ def query(
     threshold: ThresholdOpt = None,
     scene: SceneOpt = None,
     hcam: Annotated[Optional[Path], typer.Option("--hcam", help=f"hcam.h5 with the segment features (default DATA/{scene_folder.HCAM}).")] = None,
-    source: Annotated[str, typer.Option("--source", help="auto: the language field of the newest stage3.ply/stage2.ply rendered at the views when one exists, else hcam.h5; field; hcam: hcam.h5's segment features (before 3D training).")] = _D.source,
+    source: SourceOpt = _D.source,
     force: Annotated[bool, typer.Option("--force", help="Write into a --heatmaps folder that holds other files.")] = False,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,

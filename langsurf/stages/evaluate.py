@@ -7,8 +7,10 @@ gt/points.ply or ScanNet's *.labels.ply) and its category list: a JSON list of n
 scored against the points of that label: precision, recall, F-score at tau, floater share (query3d).
 
 2D (LERF-OVS protocol): a folder of per-view label JSON (`info.name` = the image name, `objects` with
-`category`, `segmentation` polygon [[x, y], ...] and `bbox` [x0, y0, x1, y1]). The relevancy maps are
-hcam.h5's per-segment features painted into the segment maps at the label's size (`--source hcam`); per view
+`category`, `segmentation` polygon [[x, y], ...] and `bbox` [x0, y0, x1, y1]). The relevancy maps come from
+`--source` (relevancy_maps, as `query --heatmaps`): the field's latents rendered at each labelled view and decoded
+(`field`, the paper's protocol; `auto` takes it when a stage-2/3 PLY is present), or hcam.h5's per-segment
+features painted into the segment maps (`hcam`); both resized to the label's size. Per view
 and category: LangSplat's mask (smoothed, best level by the highest maximum, min-max normalised, > 0.4)
 against the union of the category's polygons (IoU), and LERF's localisation (box filter 20, argmax inside a
 box of the category). mIoU and localisation accuracy average over (view, category) pairs.
@@ -27,7 +29,7 @@ import numpy as np
 
 from langsurf import field as field_mod
 from langsurf import query3d as q3
-from langsurf import scene_folder
+from langsurf import relevancy_maps, scene_folder
 from langsurf.errors import LangsurfError
 from langsurf.formats import pointcloud
 from langsurf.formats.common import atomic_path
@@ -55,6 +57,7 @@ class EvaluateConfig:
     tau: float = q3.TAU
     threshold: float = q3.DEFAULT_THRESHOLD
     smooth_size: int = rel.SMOOTH_SIZE
+    source: str = "auto"  # 2D maps: field (the stage-2/3 PLY rendered), hcam (hcam.h5), auto (field if present)
 
 
 @dataclass
@@ -140,27 +143,29 @@ def read_label_file(path: Path) -> tuple[str, int, int, dict[str, tuple[np.ndarr
 
 
 def evaluate_2d(paths: EvaluatePaths, config: EvaluateConfig) -> list[dict[str, Any]]:
-    """One row per category: mIoU and localisation accuracy over the labelled views (from hcam.h5)."""
+    """One row per category: mIoU and localisation accuracy over the labelled views (`config.source`'s maps)."""
     files = sorted(paths.labels.glob("*.json")) if paths.labels.is_dir() else []
     if not files:
         raise LangsurfError(f"--labels {paths.labels}: no label JSON files there; give a LERF-OVS label folder")
     scene_path = paths.scene or paths.data / scene_folder.SCENE
     scene = scene_folder.read_scene(scene_path)
     labelled = [read_label_file(f) for f in files]
-    hcam, _ = scene_folder.read_hcam(scene, scene_path, paths.hcam or paths.data / scene_folder.HCAM, maps={n for n, *_ in labelled})
-    encoder = make_encoder(hcam.encoder)
-    negatives = rel.negative_embeddings(encoder)
     known = {img.name for img in scene.images}
-    scores: dict[str, list[tuple[float, bool]]] = {}
-    for (name, width, height, cats), path in zip(labelled, files):
+    for (name, *_), path in zip(labelled, files):
         if name not in known:
             raise LangsurfError(f"{path}: info.name {name!r} is not an image of {scene_path}")
-        img = hcam.image(name)
-        seg = {lv: cv2.resize(s, (width, height), interpolation=cv2.INTER_NEAREST) for lv, s in img.seg.items()}
-        smooth = max(1, round(config.smooth_size * width / img.width))
+    source = relevancy_maps.open_maps(config.source, scene_path, scene, {n for n, *_ in labelled}, paths.hcam, paths.ply, paths.autoencoder)
+    encoder = make_encoder(source.encoder)
+    negatives = rel.negative_embeddings(encoder)
+    scores: dict[str, list[tuple[float, bool]]] = {}
+    for name, width, height, cats in labelled:
         for cat, (gt, boxes) in cats.items():
-            maps = rel.level_maps(seg, img.features, encoder.encode_text(cat), negatives)
-            pred, level = rel.predict_mask(maps, smooth)
+            maps, _ = source.maps(name, encoder.encode_text(cat), negatives)
+            map_width = next(iter(maps.values())).shape[1]
+            # to the label's size: hcam's segment maps by nearest pixel (as painting resized segments), the field's linearly
+            interpolation = cv2.INTER_LINEAR if isinstance(source, relevancy_maps.FieldMaps) else cv2.INTER_NEAREST
+            maps = {lv: m if m.shape == (height, width) else cv2.resize(m, (width, height), interpolation=interpolation) for lv, m in maps.items()}
+            pred, level = rel.predict_mask(maps, max(1, round(config.smooth_size * width / map_width)))
             hit = rel.localisation_hit(maps[level], boxes, LOCALISATION_BOX)
             scores.setdefault(cat, []).append((rel.iou(pred, gt), hit))
     return [{"query": c, "views": len(v), "miou": float(np.mean([i for i, _ in v])), "loc_acc": float(np.mean([h for _, h in v]))} for c, v in sorted(scores.items())]

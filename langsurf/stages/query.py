@@ -35,29 +35,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
-import torch
 
 from langsurf import field as field_mod
 from langsurf import query3d as q3
-from langsurf import scene_folder
+from langsurf import relevancy_maps, scene_folder
 from langsurf.errors import Interrupted, LangsurfError, listing
 from langsurf.formats import pointcloud
-from langsurf.formats import autoencoder as ae_format
-from langsurf.formats import gaussians as ply_format
-from langsurf.formats import scene as scene_format
-from langsurf.formats.common import atomic_path, check_writable, file_digest, provenance
-from langsurf.models import autoencoder
+from langsurf.formats.common import atomic_path, check_writable, provenance
 from langsurf.models import relevancy as rel
 from langsurf.models.base import LEVELS
 from langsurf.models.registry import make_encoder
 from langsurf.progress import Progress, no_progress
 from langsurf.splat.sh import sh_to_rgb
-from langsurf.training.common import data_to_gaussians, render_view
 
 EVAL_SPLIT = scene_folder.DEFAULT_EVAL_SPLIT  # test views: those `langsurf train` holds out by default (every 8th)
-SOURCES = ("auto", "field", "hcam")
+SOURCES = relevancy_maps.SOURCES
 PNG_SUFFIXES = ("_heatmap.png", "_mask.png", "_overlay.png")
 SUMMARY_FILES = ("query.csv", "query.json")
 COLUMNS = ["view", "split", "level", "max_relevancy", "mask_area", "mask_pixels"]
@@ -90,6 +83,7 @@ class QueryResult:
     encoder: str
     width: int  # of the maps and PNGs (first view)
     height: int
+    source: str = "hcam"  # where the maps came from: "field" (a stage-2/3 PLY rendered) or "hcam" (hcam.h5)
     rows: list[dict[str, Any]] = field(default_factory=list)  # COLUMNS, one per view
     seconds: float = 0.0
 
@@ -107,22 +101,18 @@ class QueryResult:
 def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_progress) -> QueryResult:
     """Answer `config.text` in the selected views of the scene with heatmaps, masks and overlays."""
     start = time.perf_counter()
-    data = paths.scene.parent
     if not config.text.strip():
         raise LangsurfError('--text is empty; give what to look for, e.g. --text "red"')
     if config.level not in ("auto", "max", *LEVELS):
         raise LangsurfError(f"--level {config.level!r}: must be auto, max, {', '.join(LEVELS)}")
     if not 0.0 < config.threshold < 1.0:
         raise LangsurfError(f"--threshold {config.threshold}: must be between 0 and 1 (of the normalised relevancy)")
-    if config.source not in SOURCES:
-        raise LangsurfError(f"--source {config.source!r}: must be one of {', '.join(SOURCES)}")
     scene = scene_folder.read_scene(paths.scene)
     selected = scene_folder.select_views(scene.images, [], config.views, EVAL_SPLIT)
     if not selected:
         raise LangsurfError(f"--views {config.views!r}: selects no view of {paths.scene} (use --views all)")
-    ply = paths.gaussians or next((p for p in (data / scene_folder.stage_ply(n) for n in (3, 2)) if p.is_file()), None)
-    use_field = config.source == "field" or (config.source == "auto" and ply is not None)
-    source = _Field(paths, scene, ply, selected) if use_field else _Segments(paths, scene, selected)
+    source = relevancy_maps.open_maps(config.source, paths.scene, scene, {img.name for _, img in selected}, paths.hcam, paths.gaussians, paths.autoencoder)
+    use_field = isinstance(source, relevancy_maps.FieldMaps)
     try:
         encoder = make_encoder(source.encoder)
     except LangsurfError as e:
@@ -134,7 +124,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     own_folder = _check_folder(paths.heatmaps, config.force)
     check_writable(paths.heatmaps)
 
-    result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0)
+    result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0, "field" if use_field else "hcam")
     written: list[str] = []
     try:
         for k, (split, view) in enumerate(selected):
@@ -167,7 +157,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
         writer.writerows(result.rows)
     options = {"text": config.text, "views": config.views, "level": config.level, "threshold": config.threshold, "smooth_size": config.smooth_size}
     summary = {
-        "text": config.text, "encoder": source.encoder, "source": "field" if use_field else "hcam", "from": str(source.path), "scene": str(paths.scene),
+        "text": config.text, "encoder": source.encoder, "source": result.source, "from": str(source.path), "scene": str(paths.scene),
         "size": [result.width, result.height], "views": result.rows, "files": sorted(written),
         "provenance": provenance(source.inputs, options),
     }
@@ -180,60 +170,6 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
                 p.unlink()
     result.seconds = time.perf_counter() - start
     return result
-
-
-class _Segments:
-    """Relevancy from hcam.h5: each segment's feature painted into its level's map, at hcam.h5's map size."""
-
-    def __init__(self, paths: QueryPaths, scene: scene_format.Scene, selected: list) -> None:
-        data = paths.scene.parent
-        scene_folder.require(paths.hcam, f"`langsurf extract-hcam {data}`")
-        self.hcam, _ = scene_folder.read_hcam(scene, paths.scene, paths.hcam, maps={img.name for _, img in selected})
-        self.path, self.encoder, self.dim = paths.hcam, self.hcam.encoder, self.hcam.dim
-        self.inputs = {"hcam": file_digest(paths.hcam)}
-        self.scene, self.data = scene, data
-        self.index = {img.name: i for i, img in enumerate(scene.images)}
-
-    def maps(self, name: str, query: np.ndarray, negatives: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        img = self.hcam.image(name)
-        maps = rel.level_maps(img.seg, img.features, query, negatives)
-        photo = scene_folder.read_image(self.scene.image_path(self.data, self.index[name]), int(self.hcam.options.get("max_image_size", 0)))
-        if photo.shape[:2] != (img.height, img.width):
-            photo = cv2.resize(photo, (img.width, img.height), interpolation=cv2.INTER_AREA)
-        return maps, photo / 255.0
-
-
-class _Field:
-    """Relevancy from the language field: the PLY's latents rendered at the view (training size), decoded per level."""
-
-    def __init__(self, paths: QueryPaths, scene: scene_format.Scene, ply: Path | None, selected: list) -> None:
-        data = paths.scene.parent
-        if ply is None:
-            raise LangsurfError(f"--source field: no stage2.ply or stage3.ply in {data}; run `langsurf train {data} --stage 2` first")
-        gdata = ply_format.read(scene_folder.require(ply, f"`langsurf train {data} --stage 2`"))
-        if gdata.features.get("lang", np.zeros((0, 0))).shape[1:] != (9,):
-            raise LangsurfError(f"{ply}: has no language latents (lang_s_*, lang_m_*, lang_l_*); run `langsurf train {data} --stage 2`")
-        ae_path = scene_folder.require(paths.autoencoder or data / scene_folder.AUTOENCODER, f"`langsurf fit-autoencoder {data}`")
-        made_by = gdata.provenance.get("autoencoder")
-        if made_by is not None and made_by != file_digest(ae_path):
-            raise LangsurfError(f"{ply}: its latents were trained against another autoencoder than {ae_path}; rerun `langsurf train --stage 2 --force`")
-        self.ae = ae_format.read(ae_path)
-        self.path, self.encoder, self.dim = ply, gdata.provenance.get("encoder", self.ae.encoder), self.ae.model.dim
-        self.inputs = {"gaussians": file_digest(ply), "autoencoder": file_digest(ae_path)}
-        self.g = data_to_gaussians(gdata)
-        views, _ = scene_folder.load_views(paths.scene, scene, scene_folder.scene_downscale(scene, None))
-        self.views = {v.name: v for v in views}
-
-    def maps(self, name: str, query: np.ndarray, negatives: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        view = self.views[name]
-        with torch.no_grad():
-            out = render_view(self.g, view.camera, self.g.sh_degree, torch.zeros(3), "auto", channels=self.g.params["lang"])
-        lang = out.channels.numpy()  # [H, W, 9]
-        maps = {
-            level: rel.relevancy(autoencoder.decode(self.ae.model, lang[..., 3 * i : 3 * i + 3]), query, negatives)
-            for i, level in enumerate(LEVELS)
-        }
-        return maps, view.image.numpy().astype(np.float64)
 
 
 def _is_query_output(name: str) -> bool:
