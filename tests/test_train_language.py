@@ -212,3 +212,20 @@ def test_cli_stage2_stage3_and_field_query_end_to_end(scene: Path, tmp_path: Pat
     assert ply_format.read(data / "stage3.ply").features["ins"].shape[1] == 3
     q = run("query", str(data), "--text", "red", "--heatmaps", str(tmp_path / "heat"), "--views", "all")
     assert json.loads((tmp_path / "heat" / "query.json").read_text())["from"] == str(data / "stage3.ply") and q["views"] == 8
+
+
+@pytest.mark.parametrize("stage, option, value, message", [
+    (2, "--knn", "0", "Invalid value for '--knn'"),
+    (2, "--temperature", "0", "--temperature 0.0: must be > 0"),
+    (2, "--lr-lang", "-1", "--lr-lang -1.0: must be > 0"),
+    (2, "--sg-weight", "-1", "Invalid value for '--sg-weight'"),
+    (3, "--dmin", "-1", "--dmin -1.0: must be > 0"),
+    (3, "--ins-width", "0", "Invalid value for '--ins-width'"),
+])  # fmt: skip
+def test_stage_2_and_3_options_out_of_range_are_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
+                                                         stage: int, option: str, value: str, message: str) -> None:
+    from tests.helpers import langsurf
+
+    code, _, err = langsurf(monkeypatch, capsys, "train", str(tmp_path), "--stage", str(stage), option, value)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, err
+    assert list(tmp_path.iterdir()) == []

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import LangsurfError, check_range
 from langsurf.models.base import LEVELS
 from langsurf.scene_folder import View
 from langsurf.splat import geometry, losses, semantic
@@ -89,6 +89,22 @@ class Stage2Config:
     save_every: int = 500
     eval_every: int = 0
     backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        """Every option in its range before any work (the CLI's typer ranges, for Python callers too)."""
+        for option, value, low in (
+            ("--iterations", self.iterations, 1), ("--downscale", self.downscale, 1), ("--seed", self.seed, 0),
+            ("--knn", self.knn, 1), ("--knn-every", self.knn_every, 1), ("knn_sample", self.knn_sample, 0), ("neighbours", self.neighbours, 1),
+            ("ncc_pixels", self.ncc_pixels, 1), ("--save-every", self.save_every, 0), ("--eval-every", self.eval_every, 0),
+            ("--l1-weight", self.l1_weight, 0), ("--ssim-weight", self.ssim_weight, 0), ("--flatten-weight", self.flatten_weight, 0),
+            ("--latent-weight", self.latent_weight, 0), ("--sg-weight", self.grouping_weight, 0), ("--s3d-weight", self.spatial_weight, 0),
+            ("--normal-weight", self.normal_weight, 0), ("--geo-weight", self.geo_weight, 0), ("--ncc-weight", self.ncc_weight, 0),
+        ):
+            check_range(option, value, low)
+        for option, value in (("--temperature", self.temperature), ("--lr-lang", self.lr_lang), ("lr_means", self.lr_means),
+                              ("lr_means_final", self.lr_means_final), ("lr_scales", self.lr_scales), ("lr_quats", self.lr_quats),
+                              ("lr_opacity", self.lr_opacity), ("lr_sh", self.lr_sh)):
+            check_range(option, value, 0, above=True)
 
     def resolve(self, n_train: int) -> "Stage2Config":
         if self.baseline not in BASELINES:

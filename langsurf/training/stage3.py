@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from langsurf import scene_folder
-from langsurf.errors import LangsurfError
+from langsurf.errors import LangsurfError, check_range
 from langsurf.scene_folder import View
 from langsurf.splat import semantic
 from langsurf.splat.gaussians import Gaussians
@@ -45,6 +45,15 @@ class Stage3Config:
     save_every: int = 500
     eval_every: int = 0
     backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        """Every option in its range before any work (the CLI's typer ranges, for Python callers too)."""
+        for option, value, low in (("--iterations", self.iterations, 1), ("--downscale", self.downscale, 1), ("--seed", self.seed, 0),
+                                   ("--ins-width", self.width, 1), ("min_mask_pixels", self.min_mask_pixels, 1),
+                                   ("--save-every", self.save_every, 0), ("--eval-every", self.eval_every, 0)):
+            check_range(option, value, low)
+        check_range("--dmin", self.dmin, 0, above=True)
+        check_range("--lr-ins", self.lr_ins, 0, above=True)
 
 
 def initial_instances(lang: Tensor, width: int) -> Tensor:  # [N, 9] -> [N, width]
