@@ -96,6 +96,23 @@ def test_every_term_is_computed_and_the_ablations_switch_them_off(scene: Path) -
         assert set(ablated.last_terms) == set(spec.last_terms) - gone, flag
 
 
+def test_semantic_terms_train_the_latents_not_the_geometry(scene: Path) -> None:
+    """By default the latents render over the detached geometry: the semantic loss has no gradient on the
+    geometry; with language_moves_geometry one shared pass gives it one."""
+    grads = {}
+    for joint in (False, True):
+        spec = _stage2(scene, iterations=1, language_moves_geometry=joint)
+        setup = spec.setup(_paths(scene, "stage2_unused.ply", previous=scene / "stage1.ply"))
+        g = spec.init_gaussians()
+        g.params["lang"].data.normal_(generator=torch.Generator().manual_seed(0))  # latents that differ: blending them depends on the geometry
+        view = setup.train_views[0]
+        lat, sg = spec._semantic(spec.render(g, view, 0).channels, view)
+        (lat + sg).backward()
+        grads[joint] = {k: 0.0 if g.params[k].grad is None else float(g.params[k].grad.abs().sum()) for k in ("means", "opacity_logits", "lang")}
+    assert grads[False]["means"] == grads[False]["opacity_logits"] == 0.0 and grads[False]["lang"] > 0
+    assert grads[True]["means"] > 0 and grads[True]["opacity_logits"] > 0 and grads[True]["lang"] == pytest.approx(grads[False]["lang"], rel=1e-4)
+
+
 def test_langsplat_baseline_trains_only_the_latents_with_l1(scene: Path) -> None:
     out = scene / "stage2_langsplat.ply"
     spec = _stage2(scene, iterations=20, baseline="langsplat")

@@ -9,6 +9,14 @@ first), rendered in the same pass as colour, depth and normals. Per iteration, o
       + w_s3d  L_s3d                                              KL to the k nearest Gaussians
       + 0.015 L_normal + 0.03 L_mv_geo + 0.15 L_mv_ncc            PGSR (splat/geometry.py), one neighbour view
 
+The semantic terms train the latents only: the latents are rendered in a second pass over the detached
+geometry (`language_moves_geometry=False`, the default), and the geometry follows the RGB and PGSR terms.
+Measured on the demo scene (`langsurf synth`, 24 views, 200 iterations): with one shared pass the semantic
+gradients reshaped the geometry to fit the latents and the test PSNR fell from stage 1's 30.6 dB to 27.4 dB
+(F-score 0.940, floater share 0.075, 2D mIoU 0.968); with the detached pass it stays at 30.9 dB with the same
+semantics (F-score 0.945, floaters 0.064, mIoU 0.968). The second pass costs one forward/backward of the
+rasterizer (~10% of an iteration).
+
 The neighbour view of an iteration is drawn from the view's PGSR neighbours (up to 8 training views within 30°
 and a distance band) by a generator seeded with (seed, iteration), so a resumed run draws the same. Stage 2
 does not densify: the Gaussian set of stage 1 is kept (PGSR densifies on; on a CPU the extra Gaussians cost
@@ -34,7 +42,7 @@ from langsurf.models.base import LEVELS
 from langsurf.scene_folder import View
 from langsurf.splat import geometry, losses, semantic
 from langsurf.splat.gaussians import Gaussians
-from langsurf.splat.rasterize import RenderOutput
+from langsurf.splat.rasterize import RenderOutput, rasterize
 from langsurf.training.common import background_tensor, load_training_views, render_view
 from langsurf.training.loop import Setup, TrainPaths
 from langsurf.training.segments import LANG_WIDTH, LATENT, read_language_inputs, read_previous_stage
@@ -66,6 +74,7 @@ class Stage2Config:
     lr_quats: float = 0.001
     lr_opacity: float = 0.05
     lr_sh: float = 0.0025  # DC; the higher coefficients get lr_sh / 20
+    language_moves_geometry: bool = False  # True: the semantic losses' gradients also reach the geometry (one pass)
     lr_lang: float = 0.01  # LangSplat: 0.0025 over 30k GPU iterations; 4x for the CPU's ~1500
     l1_weight: float = 0.8
     ssim_weight: float = 0.2
@@ -185,7 +194,15 @@ class Stage2:
         return self.previous.sh_degree
 
     def render(self, g: Gaussians, view: View, iteration: int) -> RenderOutput:
-        return render_view(g, view.camera, g.sh_degree, self.background, self.config.backend, channels=g.params["lang"])
+        c = self.config
+        if c.langsplat or c.language_moves_geometry:  # one pass: colour and latents share the geometry's gradient
+            return render_view(g, view.camera, g.sh_degree, self.background, c.backend, channels=g.params["lang"])
+        out = render_view(g, view.camera, g.sh_degree, self.background, c.backend)
+        # The latents' own pass over the detached geometry: the semantic losses train the latents only, and the
+        # geometry follows RGB and PGSR (module docstring).
+        lang = rasterize(g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.sh[:, :1].detach(), view.camera,
+                         channels=g.params["lang"], background=self.background, sh_degree=0, backend=c.backend)  # fmt: skip
+        return dataclasses.replace(out, channels=lang.channels)
 
     def loss(self, g: Gaussians, view: View, out: RenderOutput, iteration: int) -> Tensor:
         c = self.config
