@@ -100,14 +100,14 @@ def prepare_crop(data: Path) -> Path:
 def train_stage2(data: Path, variant: str, iterations: int | None) -> tuple[Path, dict]:
     out = data / f"stage2_{variant}.ply"
     cfg = Stage2Config(iterations=iterations, **VARIANTS[variant])
-    r = run_stage(Stage2(cfg), TrainPaths(data / "scene.h5", out, previous=data / "stage1.ply"), progress)
+    r = run_stage(Stage2(cfg), TrainPaths(data / "scene.h5", out, previous=data / "stage1.ply"), progress, replace_stale=True)
     return out, {"seconds": r.seconds, "cpu_seconds": r.cpu_seconds, "iterations": r.iterations, "gaussians": r.gaussians,
                  "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}, "up_to_date": r.up_to_date}
 
 
 def train_stage3(data: Path, stage2: Path, iterations: int | None) -> tuple[Path, dict]:
     out = data / "stage3_full.ply"
-    r = run_stage(Stage3(Stage3Config(iterations=iterations)), TrainPaths(data / "scene.h5", out, previous=stage2), progress)
+    r = run_stage(Stage3(Stage3Config(iterations=iterations)), TrainPaths(data / "scene.h5", out, previous=stage2), progress, replace_stale=True)
     return out, {"seconds": r.seconds, "iterations": r.iterations, "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}}
 
 
