@@ -4,7 +4,7 @@ against the ground-truth surface points that some training view sees, and the ti
     python bench/mesh.py DATA [--json]     (DATA made by `langsurf synth` and trained with `langsurf train`)
 
 Issue 20's targets: Chamfer < 1% of the visible points' bounding-box diagonal, F-score at tau = 0.05
-(normalised scene units) >= 0.8, at most 60 s for 24 views of 320x240. With a language field (stage 2/3),
+(world units, as `evaluate`; also printed at 0.05 in normalised scene units, the reading of an earlier session) >= 0.8, at most 60 s for 24 views of 320x240. With a language field (stage 2/3),
 per category of the scene, `--text C --keep-query` (query_mesh on the stage's fused mesh): the share of C's
 visible ground-truth surface within tau (0.05 world units, as `evaluate`) of the kept mesh (target >= 90%) and the share of the rest's
 (objects of other categories and the room; target <= 5%).
@@ -35,7 +35,7 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     scene = scene_folder.read_scene(args.data / scene_folder.SCENE)
-    tau = 0.05 / scene.scale
+    tau = q3.TAU  # world units, as evaluate and bench/ablation.py
     gt = ground_truth.read_points(args.data)
     rows, keep_rows = [], []
     for stage in (1, 2, 3):
@@ -50,24 +50,26 @@ def main() -> None:
             r = run_export_mesh(ExportMeshPaths(args.data / scene_folder.SCENE, Path(tmp) / "mesh.ply", ply), ExportMeshConfig())
             mesh = mesh_format.read(r.out)
         if stage >= 2 and "lang" in ply_format.read(ply).features:
-            keep_rows.extend(keep_query_rows(args.data, ply, mesh, gt, seen, q3.TAU, stage))
+            keep_rows.extend(keep_query_rows(args.data, ply, mesh, gt, seen, tau, stage))
         s = ground_truth.surface_scores(mesh.vertices, points, tau)
+        normalised = ground_truth.surface_scores(mesh.vertices, points, 0.05 / scene.scale)  # tau 0.05 in normalised units
         tight = ground_truth.surface_scores(mesh.vertices, points, r.voxel_size)  # a stricter view: tau = one voxel
         rows.append({
             "stage": stage, "views": r.views, "triangles": r.triangles, "seconds": round(r.seconds, 2), "gt_points": len(points),
             "chamfer": s.chamfer, "chamfer_of_diagonal": s.chamfer / diagonal, "precision": s.precision, "recall": s.recall,
-            "fscore": s.fscore, "tau": tau, "voxel": r.voxel_size, "fscore_voxel": tight.fscore,
+            "fscore": s.fscore, "tau": tau, "fscore_normalised_tau": normalised.fscore, "voxel": r.voxel_size, "fscore_voxel": tight.fscore,
         })
     if args.json:
         print(json.dumps({"mesh": rows, "keep_query": keep_rows}))
         return
-    print(f"stage  views  triangles  seconds  chamfer  % of diag  precision  recall  F@tau  F@voxel  (tau = 0.05 normalised = {tau:.3f})")
+    print(f"stage  views  triangles  seconds  chamfer  % of diag  precision  recall  F@tau  F@norm  F@voxel  (tau = {tau} world units;"
+          f" norm: 0.05 normalised = {0.05 / scene.scale:.3f} world)")
     for r in rows:
         print(f"{r['stage']:>5}  {r['views']:>5}  {r['triangles']:>9}  {r['seconds']:>7.1f}  {r['chamfer']:7.4f}  {100 * r['chamfer_of_diagonal']:8.2f}%"
-              f"  {r['precision']:9.3f}  {r['recall']:6.3f}  {r['fscore']:.3f}  {r['fscore_voxel']:7.3f}")
+              f"  {r['precision']:9.3f}  {r['recall']:6.3f}  {r['fscore']:.3f}  {r['fscore_normalised_tau']:6.3f}  {r['fscore_voxel']:7.3f}")
 
     if keep_rows:
-        print(f"\n--keep-query (tau = {q3.TAU} world units, as evaluate): share of the visible ground truth within tau of the kept mesh")
+        print(f"\n--keep-query (tau = {tau} world units, as evaluate): share of the visible ground truth within tau of the kept mesh")
         print("stage  text        object   rest   triangles")
         for r in keep_rows:
             print(f"{r['stage']:>5}  {r['text']:<10} {r['object']:7.3f} {r['rest']:6.3f}   {r['triangles']:>9}")
