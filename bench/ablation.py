@@ -45,7 +45,7 @@ from langsurf.formats import ply
 from langsurf.splat import geometry
 from langsurf.stages.evaluate import EvaluateConfig, EvaluatePaths, run_evaluate
 from langsurf.training.common import data_to_gaussians, render_view
-from langsurf.training.loop import TrainPaths, run_stage
+from langsurf.training.loop import CheckpointMismatch, TrainPaths, run_stage
 from langsurf.training.stage2 import Stage2, Stage2Config
 from langsurf.training.stage3 import Stage3, Stage3Config
 from langsurf.scene_folder import load_views, read_scene, split_views
@@ -97,17 +97,28 @@ def prepare_crop(data: Path) -> Path:
     return crop
 
 
+def train(spec, paths: TrainPaths):
+    """run_stage, continuing an interrupted run of the same options from its checkpoint (one newer than the PLY,
+    as `langsurf run` does), replacing stale outputs."""
+    if paths.checkpoint.is_file() and (not paths.out.is_file() or paths.checkpoint.stat().st_mtime > paths.out.stat().st_mtime):
+        try:
+            return run_stage(spec, paths, progress, resume=True, replace_stale=True)
+        except CheckpointMismatch:
+            pass
+    return run_stage(spec, paths, progress, replace_stale=True)
+
+
 def train_stage2(data: Path, variant: str, iterations: int | None) -> tuple[Path, dict]:
     out = data / f"stage2_{variant}.ply"
     cfg = Stage2Config(iterations=iterations, **VARIANTS[variant])
-    r = run_stage(Stage2(cfg), TrainPaths(data / "scene.h5", out, previous=data / "stage1.ply"), progress, replace_stale=True)
+    r = train(Stage2(cfg), TrainPaths(data / "scene.h5", out, previous=data / "stage1.ply"))
     return out, {"seconds": r.seconds, "cpu_seconds": r.cpu_seconds, "iterations": r.iterations, "gaussians": r.gaussians,
                  "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}, "up_to_date": r.up_to_date}
 
 
 def train_stage3(data: Path, stage2: Path, iterations: int | None) -> tuple[Path, dict]:
     out = data / "stage3_full.ply"
-    r = run_stage(Stage3(Stage3Config(iterations=iterations)), TrainPaths(data / "scene.h5", out, previous=stage2), progress, replace_stale=True)
+    r = train(Stage3(Stage3Config(iterations=iterations)), TrainPaths(data / "scene.h5", out, previous=stage2))
     return out, {"seconds": r.seconds, "iterations": r.iterations, "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}}
 
 
