@@ -63,6 +63,23 @@ def test_short_run_lowers_loss_and_writes_ply(tiny: Path, tmp_path: Path) -> Non
     assert ckpt_format.read(data / "stage1.ckpt").iteration == 40
 
 
+def test_cpu_backend_on_one_thread_is_bit_reproducible(tiny: Path, tmp_path: Path) -> None:
+    """With two threads the kernel's backward sums a Gaussian's gradient in an order that depends on how the
+    threads met in the tile queue (a run of 300 iterations differed by 0.01 dB); on one thread it is fixed."""
+    import torch
+
+    data = _copy(tiny, tmp_path / "s")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for k in range(2):
+            run_train(TrainPaths(data / "scene.h5", data / f"run{k}.ply"), TrainConfig(iterations=60, backend="cpu", densify_from=10, densify_every=10, save_every=0))
+    finally:
+        torch.set_num_threads(threads)
+    a, b = ply_format.read(data / "run0.ply"), ply_format.read(data / "run1.ply")
+    assert len(a) == len(b) and all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"))
+
+
 def test_view_order_is_a_permutation_per_epoch() -> None:
     order = [view_order(3, it, 5) for it in range(10)]
     assert sorted(order[:5]) == list(range(5)) and sorted(order[5:]) == list(range(5))
