@@ -141,6 +141,24 @@ def evaluate(ply_path: Path, data: Path, autoencoder: Path, threshold: float) ->
             "2d": {"miou": o["miou"], "loc_acc": o["loc_acc"]}}  # fmt: skip
 
 
+def floaters_off_surfaces(ply_path: Path, data: Path, autoencoder: Path, threshold: float) -> dict:
+    """Of each category's selected Gaussians: the share farther than tau from its own category's surface (the
+    floater share), and the share farther than tau from every ground-truth surface (off any surface: in the air)."""
+    meta = json.loads((data / "gt" / "scene.json").read_text())
+    pts = read_points(data / "gt" / "points.ply")
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)
+    everywhere = cKDTree(xyz)
+    fld = read_field(data, ply_path, autoencoder)
+    own, air = [], []
+    for k, cat in enumerate(meta["categories"]):
+        means = fld.gaussians.means[answer(fld, cat, threshold).mask]
+        if len(means) == 0:
+            continue
+        own.append(float((cKDTree(xyz[pts["label"] == k]).query(means)[0] > TAU).mean()))
+        air.append(float((everywhere.query(means)[0] > TAU).mean()))
+    return {"floaters": float(np.mean(own)), "off_every_surface": float(np.mean(air))}
+
+
 def evaluate_geometry(ply: Path, data: Path) -> dict:
     scene = read_scene(data / "scene.h5")
     views, _ = load_views(data / "scene.h5", scene, 1)
@@ -213,6 +231,7 @@ def run_seed(seed: int, args: argparse.Namespace) -> dict:
         where = prepare_crop(data) if variant == "no-hcam" else data
         ply_path, timing = train_stage2(where, variant, args.stage2_iterations)
         row = {"train": timing, **evaluate(ply_path, data, where / "autoencoder.h5", args.threshold)}
+        row["3d"]["off_every_surface"] = floaters_off_surfaces(ply_path, data, where / "autoencoder.h5", args.threshold)["off_every_surface"]
         if variant in ("full", "no-geo"):
             row["geometry"] = evaluate_geometry(ply_path, data)
         if variant == "full" and not args.no_stage3:
@@ -224,11 +243,11 @@ def run_seed(seed: int, args: argparse.Namespace) -> dict:
 
 
 def print_table(results: list[dict]) -> None:
-    print(f"\n{'seed':>4} {'variant':<20} {'F3D':>6} {'prec':>6} {'rec':>6} {'float':>6} {'mIoU':>6} {'loc':>6} {'s2 s':>7}")
+    print(f"\n{'seed':>4} {'variant':<20} {'F3D':>6} {'prec':>6} {'rec':>6} {'float':>6} {'air':>6} {'mIoU':>6} {'loc':>6} {'s2 s':>7}")
     for r in results:
         for name, row in r["variants"].items():
             d3, d2 = row["3d"], row["2d"]
-            print(f"{r['seed']:>4} {name:<20} {d3['f']:6.3f} {d3['precision']:6.3f} {d3['recall']:6.3f} {d3['floaters']:6.3f} "
+            print(f"{r['seed']:>4} {name:<20} {d3['f']:6.3f} {d3['precision']:6.3f} {d3['recall']:6.3f} {d3['floaters']:6.3f} {d3['off_every_surface']:6.3f} "
                   f"{d2['miou']:6.3f} {d2['loc_acc']:6.3f} {row['train']['seconds']:7.1f}")
     print(f"\n{'seed':>4} {'model':<20} {'normal deg':>10} {'depth err':>10}")
     for r in results:
