@@ -245,7 +245,8 @@ def _tokens_attend(attn: nn.Module, tokens: torch.Tensor, image: torch.Tensor, k
 def _image_attends(attn: nn.Module, queries: torch.Tensor, tokens: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     """SAM's image -> token cross attention, folded so that the N image tokens meet only h*T columns: the keys
     go into the query projection (q_h . k_h = x . (W_q,h^T k_h) + b_q,h . k_h) and the output projection into
-    the values (out_proj(sum_h attn_h v_h) = sum_h attn_h (W_o,h v_h) + b_o).
+    the values (out_proj(sum_h attn_h v_h) = sum_h attn_h (W_o,h v_h + b_o / h), each head's weights summing to 1,
+    so that no bias is added over the N image tokens).
     queries [B, N, C] = image + positional embedding (or [N, c'] already projected: the first layer's, shared),
     tokens [B, T, C] the keys' input, values [B, T, C] -> [B, N, C]."""
     h = attn.num_attention_heads
@@ -263,7 +264,7 @@ def _image_attends(attn: nn.Module, queries: torch.Tensor, tokens: torch.Tensor,
     weights = torch.softmax(scores.unflatten(-1, (h, -1)), dim=-1).flatten(2)  # [B, N, h*T]
     v = _heads(attn.v_proj(values), h)  # [B, h, T, d]
     wo = attn.out_proj.weight.unflatten(1, (h, -1)).permute(1, 2, 0)  # [h, d, C]
-    return weights @ (v @ wo).flatten(1, 2) + attn.out_proj.bias  # [B, N, C]
+    return weights @ ((v @ wo).flatten(1, 2) + attn.out_proj.bias / h)  # [B, N, C]
 
 
 class SamContext(nn.Module):
