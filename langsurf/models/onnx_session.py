@@ -63,15 +63,21 @@ def open_session(
     ONNX Runtime's CPU memory arena keeps the largest activations of any call for the session's lifetime: off by
     default (SAM ViT-B's encoder: 7.3 GB peak with it, 4.1 GB without, at no measurable cost); `arena` for a
     graph whose calls are sized to a memory budget, where reusing its buffers instead of faulting in fresh
-    pages on every call halves the time (SAM's prompt decoder)."""
+    pages on every call halves the time (SAM's prompt decoder).
+    Measured on SAM ViT-B's prompt decoder (CPU seconds, in-process A/B, docs/models.md): ONNX Runtime's
+    SkipLayerNormalization kernel over the image tokens takes 3.7x a plain LayerNormalization of their size (the
+    decoder 16% slower in all), so that fusion is off; worker threads spinning while they wait for work cost
+    another 10%, so they sleep."""
     if not path.is_file():
         raise LangsurfError(f"{path}: missing; {export_hint(kind)}")
     available = ort.get_available_providers()
     providers = [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
     options = ort.SessionOptions()
     options.enable_cpu_mem_arena = arena
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
-        session = ort.InferenceSession(str(path), options, providers=providers)
+        session = ort.InferenceSession(str(path), options, providers=providers,
+                                       disabled_optimizers=["SkipLayerNormFusion"])
     except Exception as e:  # ONNX Runtime raises its own pybind exception types (InvalidProtobuf, Fail, ...)
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise LangsurfError(f"{path}: not a readable ONNX model ({reason}); {export_hint(kind)}") from e
