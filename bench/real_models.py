@@ -14,6 +14,7 @@ worst case. --compare also runs today's one-call decoder (exported beside the fo
 filters off and reports how well its masks match the staged decoder's (best IoU of each mask, per level).
 
     .venv/bin/python bench/real_models.py [--work DIR] [--images 2] [--sizes 320x240 640x480] [--compare] [--json]
+    .venv/bin/python bench/real_models.py --phases   # where one image's seconds go
 
 The last line with --json is a list of rows {"encoder", "masks", "width", "height", "filters",
 "seconds_per_image", "peak_rss_gb"} (plus "cpu_seconds_per_image"), encoder/masks as clip/sam/palette/classic.
@@ -169,6 +170,37 @@ def child_compare(work: Path, row: dict) -> dict:
     return result
 
 
+def child_phases(work: Path, row: dict) -> dict:
+    """One image, CLIP + SAM: CPU and wall seconds per phase of extract_image (each stage's calls wrapped)."""
+    from langsurf.models import onnx_sam
+    from langsurf.stages import extract_hcam
+
+    encoder, masker = _generators(work, "clip", "sam", row["filters"], row["points_per_side"])
+    phases: dict[str, list[float]] = {}
+
+    def timed(name: str, f):
+        def run(*args, **kwargs):
+            c0, t0 = time.process_time(), time.perf_counter()
+            result = f(*args, **kwargs)
+            cpu, wall, calls = phases.get(name, [0.0, 0.0, 0])
+            phases[name] = [cpu + time.process_time() - c0, wall + time.perf_counter() - t0, calls + 1]
+            return result
+        return run
+
+    for name, owner, attr in [("SAM encoder", masker, "_embed"), ("decoder context", masker, "context"),
+                              ("decoder prompts", masker, "prompts"), ("decoder masks (upscaling)", masker, "masks"),
+                              ("post: upsample logits", onnx_sam, "upsample_logits"),
+                              ("post: stability", onnx_sam, "stability_score"), ("post: boxes", onnx_sam, "mask_boxes"),
+                              ("post: NMS", onnx_sam, "box_nms"), ("CLIP dense features", encoder, "encode_image"),
+                              ("pooling", extract_hcam, "pool_masks")]:
+        setattr(owner, attr, timed(name, getattr(owner, attr)))
+    image = random_image(row["height"], row["width"], seed=0)
+    c0, t0 = time.process_time(), time.perf_counter()
+    extract_hcam.extract_image(image, encoder, masker)
+    phases["total"] = [time.process_time() - c0, time.perf_counter() - t0, 1]
+    return {name: [round(cpu, 2), round(wall, 2), calls] for name, (cpu, wall, calls) in phases.items()}
+
+
 def run_child(mode: str, work: Path, row: dict) -> dict:
     out = subprocess.run([sys.executable, __file__, "--work", str(work), f"--{mode}", json.dumps(row)],
                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -185,15 +217,26 @@ def main() -> None:
     parser.add_argument("--rows", nargs="+", default=None, help="only these rows, as encoder+masks+filters (clip+sam+on)")
     parser.add_argument("--points-per-side", type=int, default=None, help="SAM's grid for the sam rows (default 32)")
     parser.add_argument("--compare", action="store_true", help="also match the masks against today's one-call decoder")
+    parser.add_argument("--phases", action="store_true",
+                        help="only CPU and wall seconds per phase of one CLIP + SAM image (first size, filters on)")
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--row", help=argparse.SUPPRESS)
-    parser.add_argument("--match", help=argparse.SUPPRESS)
+    for mode in ("row", "match", "phase"):
+        parser.add_argument(f"--{mode}", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.row or args.match:
-        print(json.dumps(child_row(args.work, json.loads(args.row)) if args.row else child_compare(args.work, json.loads(args.match))))
-        return
+    children = {"row": child_row, "match": child_compare, "phase": child_phases}
+    for mode, child in children.items():
+        if getattr(args, mode):
+            print(json.dumps(child(args.work, json.loads(getattr(args, mode)))))
+            return
     args.work.mkdir(parents=True, exist_ok=True)
     prepare(args.work)
+    if args.phases:
+        width, height = (int(v) for v in args.sizes[0].split("x"))
+        spec = {"width": width, "height": height, "filters": "on", "points_per_side": args.points_per_side}
+        print(f"one {width}x{height} image, CLIP + SAM, filters on: {'phase':26} {'cpu s':>7} {'wall s':>7} {'calls':>5}")
+        for name, (cpu, wall, calls) in run_child("phase", args.work, spec).items():
+            print(f"{'':44}{name:26} {cpu:7.2f} {wall:7.2f} {calls:5}")
+        return
     wanted = [tuple(r.split("+")) for r in args.rows] if args.rows else ROWS
     rows = []
     print(f"{'encoder':8} {'masks':8} {'size':8} {'filters':7} {'s/image':>8} {'cpu s':>7} {'peak GB':>8} {'segments':>8}")
