@@ -6,7 +6,8 @@ latents are those of the palette colour words (red, blue, grey, green, yellow in
 - query: text -> tabulated selection (query3d.select) -> written point cloud PLY (the CLI's path after the PLY
   is read; text encoding excluded, as the issue asks);
 - exact: the same with every Gaussian's latent decoded (exact=True);
-- remove: selection -> convex hull -> inside test -> the rest written as a Gaussian PLY;
+- remove: selection -> the objects' grown hulls (query3d.inside_object_hulls, as `remove`) -> the rest written
+  as a Gaussian PLY;
 - grid: decoding the autoencoder's relevancy grid (query3d.decode_grid), once per autoencoder: the CLI caches
   it under $LANGSURF_CACHE, so only a scene's first query pays it;
 - read: reading the stage-3 PLY (reported apart: it is the same for every command).
@@ -65,7 +66,7 @@ def query_once(data: ply_format.GaussianData, model, query, negatives, out: Path
 def remove_once(data: ply_format.GaussianData, model, query, negatives, out: Path, grid: q3.DecodedGrid) -> float:
     start = time.perf_counter()
     sel = q3.select(q3.split_levels(data.features["lang"]), model, query, negatives, grid=grid)
-    inside = q3.inside_hull(data.means, data.means[sel.mask])
+    inside = q3.inside_object_hulls(data.means, data.log_scales, sel.mask)
     ply_format.write(out, field_mod.subset(data, ~inside))
     return time.perf_counter() - start
 

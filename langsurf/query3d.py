@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from langsurf.errors import LangsurfError
 from langsurf.models import relevancy as rel
@@ -56,6 +56,9 @@ TABLE_SIZE = (64, 128)  # latitude x longitude cells of the relevancy table (max
 # DBSCAN's eps over the median k-distance. Chosen on stage2-losses' synthetic scene s1 (two blue objects, 300
 # stage-3 iterations, instance features 1.18 apart with a spread of 0.55): 4 merged them, 2 gives 1430 / 1267 of 2800.
 EPS_FACTOR = 2.0
+CLUSTER_SAMPLE = 10_000  # Gaussians DBSCAN clusters at most (cluster_instances)
+MARGIN_SIGMAS = 2.0  # removal grows an object's hull by this many standard deviations (stages/edit.py says why)
+MIN_PART = 0.1  # a spatial cluster under this share of the largest is a fragment, not an object to remove
 TAU = 0.05  # F-score distance, in the scene's normalised units (DESIGN.md)
 
 
@@ -243,25 +246,34 @@ def select(
 
 
 def cluster_instances(
-    ins: np.ndarray,  # [M, C] instance features of the selected Gaussians
+    ins: np.ndarray,  # [M, C] instance features (or positions) of the selected Gaussians
     eps: float | None = None,
     min_samples: int = 10,
+    sample: int = CLUSTER_SAMPLE,
 ) -> np.ndarray:
     """[M] int instance label per Gaussian (-1: noise), 0 = the largest instance, 1 the next, ...
 
     DBSCAN over the instance features; eps None picks it from the data: EPS_FACTOR x the median distance of a
-    Gaussian to its `min_samples`-th neighbour in feature space (DBSCAN's k-distance rule)."""
+    Gaussian to its `min_samples`-th neighbour in feature space (DBSCAN's k-distance rule). Above `sample`
+    Gaussians DBSCAN runs on a fixed random `sample` of them and every other one takes the label of its nearest
+    sampled Gaussian if that lies within eps (as DBSCAN attaches a border point), else -1: DBSCAN's neighbour
+    lists grow with the density, so 200k selected Gaussians took 20 s, a 10k sample 0.1 s."""
     from sklearn.cluster import DBSCAN  # heavy import, only for --instance
 
     if len(ins) == 0:
         return np.zeros(0, dtype=np.int64)
-    k = min(min_samples, len(ins) - 1)
+    rows = np.sort(np.random.default_rng(0).choice(len(ins), sample, replace=False)) if len(ins) > sample else np.arange(len(ins))
+    part = np.asarray(ins, dtype=np.float64)[rows]
+    k = min(min_samples, len(part) - 1)
     if eps is None:
         if k < 1:
             return np.zeros(len(ins), dtype=np.int64)
-        dist, _ = cKDTree(ins).query(ins, k=k + 1)
+        dist, _ = cKDTree(part).query(part, k=k + 1)
         eps = max(EPS_FACTOR * float(np.median(dist[:, -1])), 1e-6)
-    raw = DBSCAN(eps=eps, min_samples=max(1, min(min_samples, len(ins)))).fit_predict(ins)
+    raw = DBSCAN(eps=eps, min_samples=max(1, min(min_samples, len(part)))).fit_predict(part)
+    if len(rows) < len(ins):
+        dist, nearest = cKDTree(part).query(ins, k=1)
+        raw = np.where(dist <= eps, raw[nearest], -1)
     ids, counts = np.unique(raw[raw >= 0], return_counts=True)
     order = ids[np.argsort(-counts, kind="stable")]
     remap = np.full(raw.max() + 2 if len(raw) else 1, -1, dtype=np.int64)
@@ -280,38 +292,61 @@ def best_instance(labels: np.ndarray, relevancy: np.ndarray) -> int:
 def inside_hull(
     points: np.ndarray,  # [N, 3]
     hull_points: np.ndarray,  # [M, 3], M >= 4 and not coplanar
+    margin: float = 0.0,
     tolerance: float = 1e-6,
 ) -> np.ndarray:
-    """[N] bool: each point inside (or within `tolerance` of) the convex hull of `hull_points`."""
+    """[N] bool: each point inside the convex hull of `hull_points` grown by `margin` (+ `tolerance`).
+
+    The hull is its facets' half-spaces n.x + b <= 0 (unit normals n): a point is inside when n.x + b <= margin
+    for every facet and it lies in the hull's bounding box grown by margin (which cuts the corners that moving
+    the planes out would stretch). A matrix product, run only on the points in the grown box."""
     try:
         hull = ConvexHull(np.asarray(hull_points, dtype=np.float64))
     except (QhullError, ValueError) as e:
         raise LangsurfError(f"the {len(hull_points)} selected Gaussians span no volume, so they have no convex hull; select more (lower --threshold)") from e
     corners = hull.points[hull.vertices]
-    pts = np.asarray(points, dtype=np.float64)
-    inside = np.all((pts >= corners.min(axis=0) - tolerance) & (pts <= corners.max(axis=0) + tolerance), axis=1)
-    idx = np.flatnonzero(inside)  # only the points in the hull's box are walked through its tetrahedra
-    inside[idx] = Delaunay(corners).find_simplex(pts[idx], tol=tolerance) >= 0
+    reach = margin + tolerance
+    pts = np.asarray(points)
+    lo, hi = (corners.min(axis=0) - reach).astype(pts.dtype), (corners.max(axis=0) + reach).astype(pts.dtype)
+    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    idx = np.flatnonzero(inside)
+    normals, offsets = hull.equations[:, :3], hull.equations[:, 3] - reach
+    step = max(1, 2**22 // len(offsets))  # points per block, so a block's [step, facets] products stay small
+    for i in range(0, len(idx), step):
+        block = idx[i : i + step]
+        inside[block] = np.all(pts[block].astype(np.float64) @ normals.T + offsets <= 0.0, axis=1)
     return inside
 
 
 def inside_object_hulls(
-    points: np.ndarray,  # [N, 3]
-    selected: np.ndarray,  # [M, 3] positions of the selected Gaussians
+    points: np.ndarray,  # [N, 3] Gaussian positions
+    log_scales: np.ndarray,  # [N, 3] their log standard deviations
+    selected: np.ndarray,  # [N] bool, the Gaussians answering the text
     min_samples: int = 10,
+    margin_sigmas: float = MARGIN_SIGMAS,
+    min_part: float = MIN_PART,
 ) -> np.ndarray:
-    """[N] bool: inside the convex hull of any spatial cluster of `selected` (DBSCAN over positions, the
-    eps rule of cluster_instances); stray selected Gaussians (DBSCAN noise) and the gaps between two objects of
-    one kind are left out, which one hull around all of them would swallow."""
-    labels = cluster_instances(np.asarray(selected, dtype=np.float64), min_samples=min_samples)
+    """[N] bool: the Gaussians `remove` deletes (`extract` keeps): inside the hull of an object of `selected`,
+    grown by `margin_sigmas` of that object's Gaussians' median largest standard deviation.
+
+    Objects are the spatial clusters of the selected positions (DBSCAN, the eps rule of cluster_instances);
+    a cluster under `min_part` of the largest is a fragment (on s1: 11 Gaussians on the blue-tinged edge of the
+    cyan box beside 1410 and 1297 on the two blue objects), as are DBSCAN's noise: no hull, so stray selected
+    Gaussians and the gaps between two objects of one kind are left out, which one hull around all of them
+    would swallow. The margin: stages/edit.py says why."""
+    pos = points[selected]
+    sigma = np.exp(log_scales[selected].max(axis=1))
+    labels = cluster_instances(np.asarray(pos, dtype=np.float64), min_samples=min_samples)
+    sizes = np.bincount(labels[labels >= 0])
     inside = np.zeros(len(points), dtype=bool)
-    for k in range(labels.max(initial=-1) + 1):
-        part = selected[labels == k]
-        if len(part) >= 4:
-            try:
-                inside |= inside_hull(points, part)
-            except LangsurfError:  # a flat cluster has no volume to delete
-                continue
+    for k, size in enumerate(sizes):
+        if size < max(4, min_part * sizes[0]):
+            continue
+        part = labels == k
+        try:
+            inside |= inside_hull(points, pos[part], margin_sigmas * float(np.median(sigma[part])))
+        except LangsurfError:  # a flat cluster has no volume to delete
+            continue
     return inside
 
 

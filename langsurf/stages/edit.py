@@ -4,8 +4,21 @@ remove (the paper's removal): the Gaussians answering the text (field.answer, `-
 their convex hull -> every Gaussian inside the hull is deleted. One hull per spatial cluster of the answer
 (query3d.inside_object_hulls): on stage2's scene s1 one hull around both blue objects and the stray selected
 Gaussians kept only 61% of the Gaussians near other objects; the rest is written as a standard 3DGS PLY with
-its language and instance properties, so it can be queried again. extract writes the Gaussians inside the
-hull instead. insert places the Gaussians of one PLY (an extracted object) into another scene: the object is
+its language and instance properties, so it can be queried again.
+
+The hull is grown by MARGIN_SIGMAS = 2 of the object's Gaussians' median largest standard deviation (about
+0.05 on the synthetic scenes). Why: the hull of the selected centres leaves a rim of the object's own
+Gaussians just outside it, where the field's latents mix the object with the floor it stands on: object-
+coloured and contact-shadow Gaussians whose relevancy (about 0.01) no threshold would take. On the trained
+scene s1 (bench/removal.py) they were the 4-6% of each object's near-surface Gaussians that survived, 80-100%
+of them within 0.03 of the floor, all of them within 0.07 of the hull. A selected Gaussian's splat reaches
+that far itself (2 sigma), so the grown hull is the region the object's splats cover: 97-99.6% of each
+object's near-surface Gaussians go, against 93-96% with no margin (0, 1, 2, 3 sigma: 94.1, 95.8, 98.3, 100%
+for green), while the floor keeps 99.7-99.9% (the rim's floor side) and no other object loses any. A margin
+from the Gaussians' own scale keeps the rule scale-free; adding the unselected Gaussians by relevancy cannot
+(the rim's relevancy is the floor's).
+
+extract writes the Gaussians inside the grown hull instead. insert places the Gaussians of one PLY (an extracted object) into another scene: the object is
 scaled by s and rotated by R about its centre c (the mean of its Gaussians), then moved to c + t, with its
 covariances and SH colours rotated (splat/transform.py). Features present in both PLYs with the same width are
 kept; others are dropped (and listed in the result). `--render DIR` writes each selected view rendered before
@@ -76,7 +89,7 @@ def run_edit(paths: EditPaths, config: EditConfig) -> EditResult:
     g = fld.gaussians
     result = EditResult(fld.ply, None, int(ans.mask.sum()), 0, 0, len(g), ans.selection.level, ans.instance, ans.sizes)
     if result.selected:
-        inside = q3.inside_object_hulls(g.means, g.means[ans.mask])
+        inside = q3.inside_object_hulls(g.means, g.log_scales, ans.mask)
         keep = inside if config.keep_inside else ~inside
         out = field_mod.subset(g, keep)
         out.provenance = {**g.provenance, "edit": {"text": config.text, "extract" if config.keep_inside else "remove": int(inside.sum()), "from": str(fld.ply)}}
