@@ -2,7 +2,7 @@
 
 Each Gaussian belongs to the surface of its nearest ground-truth point (DATA/gt/points.ply) when that lies
 within tau (0.05 world units, as bench/ablation.py): an object (gt/scene.json's instances), the floor or the
-walls (the room's points; the floor is the plane z = 0). Per query (every category by default): the share of
+walls (synth.ground_truth.surface_owners). Per query (every category by default): the share of
 each object of that category whose Gaussians are deleted ("removed", acceptance >= 95%), the share kept of
 the other objects (the lowest, and which one, and all of them together; acceptance >= 99%), of the floor and
 of the walls. With `--instance best` (run by default for a category of two or more objects) one object should
@@ -21,23 +21,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from langsurf import field as field_mod
 from langsurf import query3d as q3
-from langsurf.synth.ground_truth import read_points
+from langsurf.synth.ground_truth import FLOOR, WALLS, read_points, surface_owners
 
 TAU = 0.05  # world units, as bench/ablation.py
-FLOOR, WALLS, NONE = -2, -3, -9  # owners besides the instance ids
-
-
-def owners(means: np.ndarray, data: Path, tau: float = TAU) -> np.ndarray:
-    """[N] the instance id of the surface nearest each Gaussian (FLOOR, WALLS), NONE beyond tau of every one."""
-    pts = read_points(data)
-    room = pts.instance < 0
-    surface = np.where(room, np.where(pts.xyz[:, 2] <= 1e-3, FLOOR, WALLS), pts.instance)
-    d, i = cKDTree(pts.xyz).query(means)
-    return np.where(d <= tau, surface[i], NONE)
 
 
 def removal_row(fld: field_mod.Field, owner: np.ndarray, meta: dict, text: str, instance: str | None, margin_sigmas: float, min_part: float) -> dict:
@@ -74,7 +63,7 @@ def main() -> None:
     args = parser.parse_args()
     meta = json.loads((args.data / "gt" / "scene.json").read_text())
     fld = field_mod.read_field(args.data, args.ply)
-    owner = owners(fld.gaussians.means, args.data)
+    owner = surface_owners(fld.gaussians.means, read_points(args.data), TAU)
     texts = args.text or meta["categories"]
     pairs = [t for t in texts if sum(o["category"] == t for o in meta["instances"]) >= 2]
     jobs = [(t, None) for t in texts] + ([(t, "best") for t in pairs] if "ins" in fld.gaussians.features else [])

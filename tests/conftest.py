@@ -32,3 +32,12 @@ def field_folder(tmp_path_factory: pytest.TempPathFactory, palette_autoencoder) 
     from tests.fields import make_field
 
     return make_field(tmp_path_factory.mktemp("field"), palette_autoencoder)
+
+
+@pytest.fixture(scope="session")
+def surface_field(tmp_path_factory: pytest.TempPathFactory, palette_autoencoder) -> Path:
+    """A scene folder with Gaussians on three boxes' faces and a floor, the rim at the boxes' feet, a stray blue
+    fragment on a red box, and synth-style gt/points.ply (tests/fields.make_surface_field)."""
+    from tests.fields import make_surface_field
+
+    return make_surface_field(tmp_path_factory.mktemp("surface"), palette_autoencoder)

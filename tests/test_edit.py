@@ -25,6 +25,9 @@ from langsurf.splat.sh import eval_sh
 from langsurf.splat.transform import transform
 from langsurf.stages.edit import EditConfig, EditPaths, InsertConfig, run_edit, run_insert
 from langsurf.stages.query import Query3DConfig, Query3DPaths, run_query_3d
+from langsurf import field as field_mod
+from langsurf import query3d as q3
+from langsurf.synth import ground_truth as gt
 from tests.fields import OBJECTS, object_labels
 
 RED_A, RED_B, BLUE, FLOOR = range(4)
@@ -95,6 +98,42 @@ def test_remove_one_of_two_red_boxes_by_instance(field_folder: Path, tmp_path: P
     survived = np.array([tuple(m) in kept for m in ply_format.read(field_folder / "stage3.ply").means])
     labels = object_labels()
     assert not survived[labels == RED_B].any() and survived[labels == RED_A].all() and survived[labels == BLUE].all()
+
+
+def _removed(folder: Path, tmp_path: Path, config: EditConfig) -> tuple[np.ndarray, np.ndarray]:
+    """([N] bool: `remove` deleted the Gaussian, [N] its ground-truth surface as bench/removal.py assigns it)."""
+    before = ply_format.read(folder / "stage3.ply")
+    run_edit(EditPaths(folder, tmp_path / "rest.ply"), config)
+    kept = {tuple(m) for m in ply_format.read(tmp_path / "rest.ply").means}
+    gone = np.array([tuple(m) not in kept for m in before.means])
+    return gone, gt.surface_owners(before.means, gt.read_points(folder), q3.TAU)
+
+
+def test_remove_red_takes_both_red_boxes_with_their_rim_and_keeps_the_rest(surface_field: Path, tmp_path: Path) -> None:
+    gone, owner = _removed(surface_field, tmp_path, EditConfig("red"))
+    assert gone[owner == 0].mean() >= 0.95 and gone[owner == 1].mean() >= 0.95
+    assert 1 - gone[owner == 2].mean() >= 0.99 and 1 - gone[owner == gt.FLOOR].mean() >= 0.99
+
+
+def test_remove_red_instance_takes_one_red_box_only(surface_field: Path, tmp_path: Path) -> None:
+    gone, owner = _removed(surface_field, tmp_path, EditConfig("red", instance="best"))
+    removed = sorted(gone[owner == k].mean() for k in (0, 1))
+    assert removed[1] >= 0.95 and 1 - removed[0] >= 0.99
+    assert 1 - gone[owner == 2].mean() >= 0.99 and 1 - gone[owner == gt.FLOOR].mean() >= 0.99
+
+
+def test_remove_blue_leaves_the_red_box_under_a_stray_blue_fragment(surface_field: Path, tmp_path: Path) -> None:
+    gone, owner = _removed(surface_field, tmp_path, EditConfig("blue"))
+    assert gone[owner == 2].mean() >= 0.95
+    assert 1 - gone[owner == 0].mean() >= 0.99 and 1 - gone[owner == gt.FLOOR].mean() >= 0.99
+
+
+def test_the_rim_is_what_the_grown_hull_takes(surface_field: Path) -> None:
+    fld = field_mod.read_field(surface_field)
+    g, mask = fld.gaussians, field_mod.answer(fld, "red").mask
+    red = np.isin(gt.surface_owners(g.means, gt.read_points(surface_field), q3.TAU), [0, 1])
+    grown, bare = (q3.inside_object_hulls(g.means, g.log_scales, mask, margin_sigmas=m) for m in (q3.MARGIN_SIGMAS, 0.0))
+    assert grown[red].mean() >= 0.95 > bare[red].mean()  # without the margin the rim at the boxes' feet survives
 
 
 def test_extract_then_insert_places_the_object(field_folder: Path, tmp_path: Path) -> None:

@@ -9,18 +9,19 @@ its language and instance properties, so it can be queried again.
 The hull is grown by MARGIN_SIGMAS = 2 of the object's Gaussians' median largest standard deviation (about
 0.05 on the synthetic scenes). Why: the hull of the selected centres leaves a rim of the object's own
 Gaussians just outside it, where the field's latents mix the object with the floor it stands on: object-
-coloured and contact-shadow Gaussians whose relevancy (about 0.01) no threshold would take. On the trained
-scene s1 (bench/removal.py) they were the 4-6% of each object's near-surface Gaussians that survived, 80-100%
-of them within 0.03 of the floor, all of them within 0.07 of the hull. A selected Gaussian's splat reaches
-that far itself (2 sigma), so the grown hull is the region the object's splats cover: 97-99.6% of each
-object's near-surface Gaussians go, against 93-96% with no margin (0, 1, 2, 3 sigma: 94.1, 95.8, 98.3, 100%
-for green), while the floor keeps 99.7-99.9% (the rim's floor side) and no other object loses any. A margin
-from the Gaussians' own scale keeps the rule scale-free; adding the unselected Gaussians by relevancy cannot
-(the rim's relevancy is the floor's).
+coloured and contact-shadow Gaussians whose relevancy (about 0.01, the floor's) no threshold would take. On
+the trained synthetic scenes (bench/removal.py: stage2-losses' s1 and the ablation's seed1, stage 3) they were
+the 5-11% of each object's near-surface Gaussians that survived (on s1 80-100% of them within 0.03 of the
+floor, all within 0.07 of the hull). A selected Gaussian's splat reaches that far itself (2 sigma), so the grown hull
+is the region the object's splats cover: 95.7-99.3% of each object's near-surface Gaussians go (88.8-94.5%
+without the margin), the floor keeps 99.96-100%, the walls and every other object 100%. A margin from the
+Gaussians' own scale keeps the rule free of the scene's units; adding unselected Gaussians by relevancy
+cannot work (the rim's relevancy is the floor's). Clusters under MIN_PART of the largest get no hull (s1's
+11 blue-selected Gaussians on the cyan box cut 1.2% out of it).
 
-extract writes the Gaussians inside the grown hull instead. insert places the Gaussians of one PLY (an extracted object) into another scene: the object is
-scaled by s and rotated by R about its centre c (the mean of its Gaussians), then moved to c + t, with its
-covariances and SH colours rotated (splat/transform.py). Features present in both PLYs with the same width are
+extract writes the Gaussians inside the grown hull instead. insert places the Gaussians of one PLY (an
+extracted object) into another scene: the object is scaled by s and rotated by R about its centre c (the mean
+of its Gaussians), then moved to c + t, with its covariances and SH colours rotated (splat/transform.py). Features present in both PLYs with the same width are
 kept; others are dropped (and listed in the result). `--render DIR` writes each selected view rendered before
 (left) and after (right) the edit.
 """

@@ -62,6 +62,30 @@ def visible(scene_dir: Path, xyz: np.ndarray, view_names: list[str]) -> np.ndarr
     return seen
 
 
+FLOOR, WALLS, NO_SURFACE = -2, -3, -9  # surface_owners' labels besides the instance ids
+
+
+def surface_owners(
+    positions: np.ndarray,  # [N, 3] Gaussian centres
+    points: SurfacePoints,
+    tau: float,
+) -> np.ndarray:
+    """[N] int: the object (instance id) whose ground-truth points come nearest, when one lies within tau;
+    otherwise FLOOR or WALLS when a room point lies within tau (the floor is the plane z = 0); else NO_SURFACE.
+
+    Objects come first: a Gaussian within tau of an object's surface is that object's (the issue's "within tau
+    of C's surface"), even where the floor it stands on is as near; the room is sampled 40x sparser than the
+    objects, so the nearest sample alone would hand such Gaussians to the floor or to the object at random.
+    Each Gaussian has one owner, so no share counts a Gaussian twice."""
+    owner = np.full(len(positions), NO_SURFACE, dtype=np.int64)
+    room = points.instance < 0
+    for part, labels in ((room, np.where(points.xyz[room, 2] <= 1e-3, FLOOR, WALLS)), (~room, points.instance[~room])):
+        if part.any():
+            d, i = cKDTree(points.xyz[part]).query(positions)
+            owner = np.where(d <= tau, labels[i], owner)  # objects last, so they win
+    return owner
+
+
 @dataclass
 class SurfaceScores:
     chamfer: float  # mean of both directions' mean nearest distance
