@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.lib.recfunctions import structured_to_unstructured
 
 from langsurf.errors import LangsurfError
 from langsurf.formats import ply
@@ -128,13 +129,18 @@ def write(path: str | os.PathLike, data: GaussianData) -> None:
     n, k_rest = len(data), data.sh_rest.shape[1]
     features = [f for f in FEATURES if f in data.features]
     columns = [
-        data.means, np.zeros((n, 3)), data.sh_dc,
-        np.transpose(data.sh_rest, (0, 2, 1)).reshape(n, 3 * k_rest),  # channel-major, as graphdeco
-        data.opacity_logits[:, None], data.log_scales, data.quats,
+        data.means, np.zeros((n, 3), np.float32), data.sh_dc,
+        np.transpose(data.sh_rest, (0, 2, 1)),  # channel-major, as graphdeco
+        data.opacity_logits, data.log_scales, data.quats,
     ] + [data.features[f] for f in features]
-    table = np.concatenate([np.asarray(c, dtype=np.float32).reshape(n, -1) for c in columns], axis=1)
     names = _property_names(k_rest, {f: data.features[f].shape[1] for f in features})
-    vertices = np.ascontiguousarray(table, dtype="<f4").view([(name, "<f4") for name in names]).reshape(n)
+    table = np.empty((n, len(names)), dtype="<f4")  # filled in place: one copy of the Gaussians, not three
+    j = 0
+    for c in columns:
+        width = int(np.prod(c.shape[1:]))
+        table[:, j : j + width] = np.reshape(c, (n, width))
+        j += width
+    vertices = table.view([(name, "<f4") for name in names]).reshape(n)
     comment = f"langsurf_format_version {FORMAT_VERSION}"
     if data.provenance:
         sidecar = provenance_path(path)
@@ -204,18 +210,18 @@ def read(path: str | os.PathLike) -> GaussianData:
     v = ply.read_vertices(path, header)
     n = len(v)
 
-    def cols(*names: str) -> np.ndarray:
-        return np.stack([np.asarray(v[c], dtype=np.float32) for c in names], axis=1).reshape(n, len(names))
+    def cols(*names: str) -> np.ndarray:  # [n, len(names)] float32, one gathering copy
+        return structured_to_unstructured(v[list(names)], dtype=np.float32, copy=True).reshape(n, len(names))
 
     features = {}
     for feat in FEATURES:
         if names := feature_columns_in(present, feat):
             features[feat] = cols(*names)
-    rest = cols(*[f"f_rest_{i}" for i in range(3 * k_rest)]) if k_rest else np.zeros((n, 0), np.float32)
+    rest = cols(*[f"f_rest_{c * k_rest + k}" for k in range(k_rest) for c in range(3)]) if k_rest else np.zeros((n, 0), np.float32)
     data = GaussianData(
         means=cols("x", "y", "z"),
         sh_dc=cols("f_dc_0", "f_dc_1", "f_dc_2"),
-        sh_rest=np.ascontiguousarray(rest.reshape(n, 3, k_rest).transpose(0, 2, 1)),
+        sh_rest=rest.reshape(n, k_rest, 3),  # gathered coefficient-major from the channel-major columns
         opacity_logits=cols("opacity")[:, 0],
         log_scales=cols("scale_0", "scale_1", "scale_2"),
         quats=cols("rot_0", "rot_1", "rot_2", "rot_3"),

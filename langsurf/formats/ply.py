@@ -171,11 +171,11 @@ def write(
     body = np.ascontiguousarray(vertices.astype(np.dtype(fields), copy=False))
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(text)
-        f.write(body.tobytes())
+        f.write(body.view(np.uint8))  # the array's own bytes, not a copy of them
         if faces is not None:
             tri = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
             tri["n"], tri["v"] = 3, np.asarray(faces).reshape(-1, 3)
-            f.write(tri.tobytes())
+            f.write(tri.view(np.uint8))
 
 
 def vertex_array(columns: dict[str, np.ndarray]) -> np.ndarray:
