@@ -6,7 +6,10 @@ s: Felzenszwalb's graph-based segmentation of the image in CIELAB, lightness at 
 m, l: the s regions merged over their region adjacency graph (skimage.graph) by mean colour, with a small and a
    large CIELAB threshold, so that m joins the parts of a surface and l approaches whole objects. Merging is done
    on region means, which average out texture; lightness counts half, so shading across an object does not split
-   it.
+   it. A region the palette names black or white is never merged with one it names otherwise; that name is the
+   region's, not its pixels': its mean chromaticity at its median luminance, so highlights and a lighter pattern
+   do not make a black object grey, and a region is black only when it is darker than a cast shadow explains
+   (`_LightnessNamer`).
 l, then: colour cannot tell touching objects of one colour apart (on the synthetic scenes the image gradient on
    their boundary is hardly stronger than inside their texture), so l regions whose shape is clearly two convex
    blobs are split (see `_split_blobs`): at the narrow places of the region (watershed of its distance
@@ -28,7 +31,7 @@ from skimage.morphology import convex_hull_image, h_maxima
 from skimage.segmentation import felzenszwalb, watershed
 
 from langsurf.models.base import fit_within
-from langsurf.models.palette import PaletteEncoder, linear_image, scene_reference
+from langsurf.models.palette import PaletteEncoder, linear_image, luminance, scene_reference
 
 # Splitting l regions; hull deficiency = area of a region's convex hull that the region does not cover:
 SPLIT_AREA = (0.003, 0.2)  # only regions of this share of the image are tried; larger ones are background
@@ -38,8 +41,14 @@ SPLIT_DEPTH = 2.0  # concavities of a region's outline at least this deep (pixel
 SPLIT_GAIN = 0.5  # the parts' total hull deficiency must be at most this share of the region's
 SPLIT_OCCLUDED = 0.5  # at most this share of the region's hull deficiency may lie on other object-sized regions
 NAME_AGREE = 0.5  # adjacent m regions whose mean colours give one chromatic name this share or more join in l
+NEUTRAL_AGREE = 0.4  # regions whose top name is black or white with this share are kept apart from the rest (the
+# neutral names' lightness bands are soft: the shaded face of a white object scores ~0.45 white)
 NAME_MIN_AREA = 0.008  # regions under this share of the image are not kept apart by their black / white name
 ANY_NAME = -2
+LIGHTNESS_BINS = (-14.0, 0.25)  # log2 luminance of the first bin's lower edge, bin width: region histograms
+SHADOW_STOPS = 2.0  # a region is named black only if its median luminance is this many stops below the image's
+# (a cast shadow under ambient 0.3 of 1.05 is 1.8 stops; black paint is 2.4 stops below a dark grey floor)
+_N_BINS = int(-LIGHTNESS_BINS[0] / LIGHTNESS_BINS[1])
 
 
 class ClassicMaskGenerator:
@@ -103,10 +112,9 @@ class ClassicMaskGenerator:
         s = felzenszwalb(lab / 100.0, scale=scale, sigma=self.sigma, min_size=min_size)
         smooth = gaussian_filter(lab, sigma=(1, 1, 0))
         if self.merge_names:
-            linear = linear_image(image)
-            namer = _LightnessNamer(self._palette, scene_reference(linear), int(NAME_MIN_AREA * h * w))
-            m = _merge(smooth, s, self.merge_m, linear, namer)
-            l = _merge(smooth, _join_named(m, linear, namer), self.merge_l, linear, namer)
+            namer = _LightnessNamer(self._palette, linear_image(image), int(NAME_MIN_AREA * h * w))
+            m = _merge(smooth, s, self.merge_m, namer)
+            l = _merge(smooth, _join_named(m, namer), self.merge_l, namer)
         else:
             m = _merge(smooth, s, self.merge_m)
             l = _merge(smooth, m, self.merge_l)
@@ -123,50 +131,84 @@ def _merge(
     lab: np.ndarray,  # [H, W, 3] weighted CIELAB
     labels: np.ndarray,  # [H, W] int
     threshold: float,
-    linear: np.ndarray | None = None,  # [H, W, 3] linear RGB, for `namer`
     namer: _LightnessNamer | None = None,
 ) -> np.ndarray:
     """Hierarchically merge adjacent regions whose mean colours are closer than `threshold`; with `namer`, never
     a region named black or white with one named otherwise (their mean colours can be close in a dark room)."""
     labels = np.unique(labels, return_inverse=True)[1].reshape(labels.shape)  # ids 0..R-1
     merged = graph.merge_hierarchical(
-        labels, _rag(lab, labels, linear, namer), thresh=threshold, rag_copy=False, in_place_merge=True,
+        labels, _rag(lab, labels, namer), thresh=threshold, rag_copy=False, in_place_merge=True,
         merge_func=lambda g, src, dst: _merge_mean_color(g, src, dst, namer), weight_func=_weight_mean_color,
     )
     return merged
 
 
 class _LightnessNamer:
-    """Region mean colours and sizes -> the name id of black or white where the palette is sure of it
-    (NAME_AGREE), -1 for any other name, ANY_NAME for regions under `min_px` pixels. Black and white are told
-    from grey by lightness relative to the scene, which mean colour distances, half-weighted on lightness, do
-    not see; a small region (a dark spot of the floor, a highlight or a lighter stripe on a black object) is not
-    sure enough of its name to keep it apart."""
+    """Region statistics -> the name id of black or white where it is the palette's top name (with a share of
+    NEUTRAL_AGREE), -1 for any other name, ANY_NAME for regions under `min_px` pixels. Black and white are told from grey by lightness
+    relative to the scene, which mean colour distances, half-weighted on lightness, do not see; a small region (a
+    dark spot of the floor, a highlight or a lighter stripe on a black object) is not sure enough of its name to
+    keep it apart.
 
-    def __init__(self, palette: PaletteEncoder, reference: float, min_px: int) -> None:
-        self.palette, self.reference, self.min_px = palette, reference, min_px
-        self.neutral = np.array([palette.names.index("black"), palette.names.index("white")])
+    A region is named as one colour: its mean chromaticity at its median luminance (`colours`). The mean of
+    linear RGB is what a few highlights or a lighter pattern pull up (a glossy black sphere's mean reads grey);
+    the median is the luminance of most of the region. A region's statistics are its linear RGB total and a
+    histogram of its pixels' log2 luminance (LIGHTNESS_BINS), both of which add up when regions merge."""
 
-    def __call__(self, mean_linear: np.ndarray, count: np.ndarray) -> np.ndarray:  # [R, 3], [R] -> [R] int
-        p = self.palette.assign(mean_linear, self.reference)
+    def __init__(self, palette: PaletteEncoder, linear: np.ndarray, min_px: int) -> None:  # linear [H, W, 3]
+        self.palette, self.min_px = palette, min_px
+        self.reference = scene_reference(linear)
+        self.black, self.grey = palette.names.index("black"), palette.names.index("grey")
+        self.neutral = np.array([self.black, palette.names.index("white")])
+        self.linear = linear
+        log_y = np.log2(np.maximum(luminance(linear), 2.0 ** LIGHTNESS_BINS[0]))
+        self.bins = np.minimum(((log_y - LIGHTNESS_BINS[0]) / LIGHTNESS_BINS[1]).astype(np.int64), _N_BINS - 1)  # [H, W]
+
+    def stats(self, labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """labels [H, W] ids 0..n-1 -> per region the linear RGB total [n, 3] and luminance histogram [n, B]."""
+        flat = labels.ravel()
+        total = np.stack([np.bincount(flat, weights=self.linear[..., c].ravel(), minlength=n) for c in range(3)], axis=1)
+        hist = np.bincount(flat * _N_BINS + self.bins.ravel(), minlength=n * _N_BINS).reshape(n, _N_BINS)
+        return total, hist.astype(np.float64)
+
+    @staticmethod
+    def colours(total: np.ndarray, hist: np.ndarray) -> np.ndarray:
+        """[R, 3] linear RGB totals, [R, B] histograms -> [R, 3] each region's mean chromaticity at its median
+        luminance."""
+        count = hist.sum(axis=1)
+        mean = total / count[:, None]
+        median_bin = (np.cumsum(hist, axis=1) < 0.5 * count[:, None]).sum(axis=1)
+        median_y = 2.0 ** (LIGHTNESS_BINS[0] + (median_bin + 0.5) * LIGHTNESS_BINS[1])
+        return mean * (median_y / np.maximum(luminance(mean), 1e-12))[:, None]
+
+    def top_names(self, total: np.ndarray, hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[R, 3], [R, B] -> each region's top name [R] and its share [R]; a region is black only where it is
+        more than SHADOW_STOPS below the scene's median luminance (else grey): a cast shadow on the floor is
+        dark, but not that dark."""
+        colours = self.colours(total, hist)
+        p = self.palette.assign(colours, self.reference)
         top = p.argmax(axis=1)
-        name = np.where(np.isin(top, self.neutral) & (p.max(axis=1) >= NAME_AGREE), top, -1)
-        return np.where(count >= self.min_px, name, ANY_NAME)
+        shadow = (top == self.black) & (luminance(colours) > self.reference * 2.0 ** -SHADOW_STOPS)
+        return np.where(shadow, self.grey, top), p.max(axis=1)
+
+    def __call__(self, total: np.ndarray, hist: np.ndarray) -> np.ndarray:  # [R, 3], [R, B] -> [R] int
+        top, share = self.top_names(total, hist)
+        name = np.where(np.isin(top, self.neutral) & (share >= NEUTRAL_AGREE), top, -1)
+        return np.where(hist.sum(axis=1) >= self.min_px, name, ANY_NAME)
 
     @staticmethod
     def apart(a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | bool:
         """Whether regions named a and b must not merge by mean colour."""
         return (a != b) & (a != ANY_NAME) & (b != ANY_NAME)
 
-    def names(self, mean_linear: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """[R, 3] -> the top name [R] and whether it is sure and chromatic or black or white [R] bool."""
-        p = self.palette.assign(mean_linear, self.reference)
-        top = p.argmax(axis=1)
-        return top, (p.max(axis=1) >= NAME_AGREE) & (top != self.palette.names.index("grey"))
+    def names(self, total: np.ndarray, hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[R, 3], [R, B] -> the top name [R] and whether it is sure and chromatic or black or white [R] bool."""
+        top, share = self.top_names(total, hist)
+        return top, (share >= NAME_AGREE) & (top != self.grey)
 
 
-def _join_named(labels: np.ndarray, linear: np.ndarray, namer: _LightnessNamer) -> np.ndarray:
-    """labels [H, W] int -> ids 0..R'-1: adjacent regions whose mean colours (linear [H, W, 3]) get the same
+def _join_named(labels: np.ndarray, namer: _LightnessNamer) -> np.ndarray:
+    """labels [H, W] int -> ids 0..R'-1: adjacent regions whose colours (`_LightnessNamer.colours`) get the same
     name, not grey, with a share of at least NAME_AGREE each are joined (union-find over the adjacent pairs).
 
     Mean colours that are close (what `_merge` joins) miss the two shades of a pattern and a lit and a shaded
@@ -175,7 +217,7 @@ def _join_named(labels: np.ndarray, linear: np.ndarray, namer: _LightnessNamer) 
     """
     labels = np.unique(labels, return_inverse=True)[1].reshape(labels.shape)
     n = int(labels.max()) + 1
-    top, named = namer.names(_region_means(linear, labels, n))
+    top, named = namer.names(*namer.stats(labels, n))
     parent = np.arange(n)
 
     def root(i: int) -> int:
@@ -191,13 +233,6 @@ def _join_named(labels: np.ndarray, linear: np.ndarray, namer: _LightnessNamer) 
     return np.unique(roots, return_inverse=True)[1][labels]
 
 
-def _region_means(values: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
-    """values [H, W, C], labels [H, W] ids 0..n-1 -> [n, C] mean per region."""
-    flat = labels.ravel()
-    count = np.bincount(flat, minlength=n).astype(np.float64)
-    return np.stack([np.bincount(flat, weights=values[..., c].ravel(), minlength=n) for c in range(values.shape[2])], axis=1) / count[:, None]
-
-
 def _adjacent_pairs(labels: np.ndarray) -> np.ndarray:
     """[P, 2] sorted id pairs (a < b) of the regions of `labels` (ids 0..R-1) that touch (4-neighbours)."""
     n = int(labels.max()) + 1
@@ -210,9 +245,9 @@ def _adjacent_pairs(labels: np.ndarray) -> np.ndarray:
     return np.stack([keys // n, keys % n], axis=1)
 
 
-def _rag(lab: np.ndarray, labels: np.ndarray, linear: np.ndarray | None = None, namer: _LightnessNamer | None = None) -> graph.RAG:
+def _rag(lab: np.ndarray, labels: np.ndarray, namer: _LightnessNamer | None = None) -> graph.RAG:
     """The region adjacency graph of `labels` (ids 0..R-1) with mean colours, built with numpy; with `namer`,
-    nodes also hold their linear colour total and black / white name (`_LightnessNamer`).
+    nodes also hold their linear colour total, luminance histogram and black / white name (`_LightnessNamer`).
 
     Same node and edge attributes as skimage.graph.rag_mean_color(mode="distance"), which walks the pixels
     in Python and takes ~0.3 s at 320x240.
@@ -221,14 +256,14 @@ def _rag(lab: np.ndarray, labels: np.ndarray, linear: np.ndarray | None = None, 
     flat = labels.ravel()
     count = np.bincount(flat, minlength=n).astype(np.float64)
     total = np.stack([np.bincount(flat, weights=lab[..., c].ravel(), minlength=n) for c in range(3)], axis=1)
-    named = namer is not None and linear is not None
+    named = namer is not None
     if named:
-        total_linear = _region_means(linear, labels, n) * count[:, None]
-        name = namer(total_linear / count[:, None], count)
+        total_linear, hist = namer.stats(labels, n)
+        name = namer(total_linear, hist)
     pairs = _adjacent_pairs(labels)
     rag = graph.RAG()
     for i in range(n):
-        extra = {"total linear": total_linear[i].copy(), "name": int(name[i])} if named else {"name": ANY_NAME}
+        extra = {"total linear": total_linear[i].copy(), "histogram": hist[i].copy(), "name": int(name[i])} if named else {"name": ANY_NAME}
         rag.add_node(i, labels=[i], **{"pixel count": count[i], "total color": total[i].copy(), "mean color": total[i] / count[i]}, **extra)
     mean = total / count[:, None]
     weights = np.linalg.norm(mean[pairs[:, 0]] - mean[pairs[:, 1]], axis=1)
@@ -253,11 +288,12 @@ def _merge_mean_color(rag: graph.RAG, src: int, dst: int, namer: _LightnessNamer
     node["mean color"] = node["total color"] / node["pixel count"]
     if namer is not None:
         node["total linear"] += rag.nodes[src]["total linear"]
+        node["histogram"] += rag.nodes[src]["histogram"]
         names = {node["name"], rag.nodes[src]["name"]} - {ANY_NAME}
         if len(names) == 1 and ANY_NAME in (node["name"], rag.nodes[src]["name"]):
             node["name"] = names.pop()  # a small region does not change the name of the one it joins
         else:
-            node["name"] = int(namer(node["total linear"][None] / node["pixel count"], np.array([node["pixel count"]]))[0])
+            node["name"] = int(namer(node["total linear"][None], node["histogram"][None])[0])
 
 
 def _split_blobs(labels: np.ndarray, min_px: int, max_px: int) -> np.ndarray:
