@@ -178,3 +178,44 @@ def test_large_images_are_segmented_downscaled_at_full_size() -> None:
         assert all(m.shape == (480, 640) for m in masks[level])
     for k in range(len(OBJECTS)):
         assert max(iou(m, gt == k) for m in masks["l"]) >= 0.85
+
+
+def _black_box_and_its_shadow(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """320x240: a dark grey floor (the hard preset's, log-normal texture of +-0.5 stops) with a black box (the
+    synthetic scenes' black, 28 28 30) striped in a lighter shade (54 55 57, a third of its area) and carrying a
+    white highlight, its right face turned from the light (0.3), and its cast shadow (0.3) on the floor beside it.
+    Returns image [H, W, 3] uint8, the box [H, W] bool and the shadow [H, W] bool."""
+    h, w = 240, 320
+    rng = np.random.default_rng(seed)
+    blotch = cv2.resize(rng.normal(0, 1, (h // 8, w // 8)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    ys, xs = np.mgrid[0:h, 0:w]
+    box = (ys >= 70) & (ys < 170) & (xs >= 90) & (xs < 190)
+    shadow = (ys >= 130) & (ys < 200) & (xs >= 190) & (xs < 290)
+
+    def linear(rgb: tuple[int, int, int]) -> np.ndarray:
+        return (np.asarray(rgb, np.float64) / 255.0) ** 2.2
+
+    floor = linear((74, 70, 66)) * (2.0 ** (0.5 * blotch))[..., None]
+    paint = np.where((ys % 12 < 4)[..., None], linear((54, 55, 57)), linear((28, 28, 30)))
+    light = np.where(shadow | (box & (xs >= 150)), 0.3, 1.0)[..., None]
+    img = np.where(box[..., None], paint, floor) * light
+    img[box & (ys >= 80) & (ys < 88) & (xs >= 100) & (xs < 116)] = 0.8
+    img = 255 * np.clip(img, 0, 1) ** (1 / 2.2) + rng.normal(0, 1.5, (h, w, 3))
+    return np.clip(np.round(img), 0, 255).astype(np.uint8), box, shadow
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_shaded_patterned_black_object_is_one_black_l_mask(seed: int) -> None:
+    """The box's lighter stripes, highlight and lit face pull its mean colour up to grey (the former rule then
+    merged it into the floor: best l IoU 0.13); named by its median luminance it stays one l mask, whose pooled
+    palette feature is black, while its cast shadow, dark but not darker than shadow explains, joins the floor."""
+    img, box, shadow = _black_box_and_its_shadow(seed)
+    palette = PaletteEncoder()
+    dense = palette.encode_image(img)  # [K, H, W]
+
+    masks = ClassicMaskGenerator().generate(img)["l"]
+    obj = max(masks, key=lambda m: iou(m, box))
+    room = max(masks, key=lambda m: (m & ~box & ~shadow).sum())
+    assert iou(obj, box) >= 0.9
+    assert palette.names[int(dense[:, obj].mean(axis=1).argmax())] == "black"
+    assert (room & shadow).sum() >= 0.9 * shadow.sum()
