@@ -59,7 +59,7 @@ EPS_FACTOR = 2.0
 CLUSTER_SAMPLE = 10_000  # Gaussians DBSCAN clusters at most (cluster_instances)
 MARGIN_SIGMAS = 2.0  # removal grows an object's hull by this many standard deviations (stages/edit.py says why)
 MIN_PART = 0.1  # a spatial cluster under this share of the largest is a fragment, not an object to remove
-TAU = 0.05  # F-score distance, in the scene's normalised units (DESIGN.md)
+TAU = 0.05  # F-score distance in world units: the frame of the PLY and the labelled points (DESIGN.md, issue 18)
 
 
 def split_levels(lang: np.ndarray) -> dict[str, np.ndarray]:

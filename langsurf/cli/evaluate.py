@@ -19,7 +19,7 @@ def evaluate(
     points: Annotated[Optional[Path], typer.Option("--points", help="3D: labelled point cloud PLY (x y z and an integer label), e.g. synth's gt/points.ply.")] = None,
     categories: Annotated[Optional[Path], typer.Option("--categories", help="3D: label names: JSON list, {\"categories\": [...]} (synth's gt/scene.json) or ScanNet's label TSV.")] = None,
     labels: Annotated[Optional[Path], typer.Option("--labels", help="2D: folder of LERF-OVS label JSON per view (synth's gt/labels).")] = None,
-    tau: Annotated[float, typer.Option("--tau", help="3D: F-score distance in scene units (DESIGN.md: 0.05).")] = _D.tau,
+    tau: Annotated[float, typer.Option("--tau", help="3D: F-score distance in world units, the frame of the PLY and the labelled points (DESIGN.md: 0.05).")] = _D.tau,
     threshold: Annotated[float, typer.Option("--threshold", help="3D: selection threshold on the raw relevancy (as query --out).")] = _D.threshold,
     ply: PlyOpt = None,
     autoencoder: AutoencoderOpt = None,
