@@ -71,17 +71,23 @@ class FieldMaps:
         self.g = data_to_gaussians(gdata)
         views, _ = scene_folder.load_views(scene_path, scene, scene_folder.scene_downscale(scene, None))
         self.views = {v.name: v for v in views}
+        self._last: tuple[str, dict[str, np.ndarray]] | None = None
 
     def maps(self, name: str, query: np.ndarray, negatives: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
         view = self.views[name]
-        with torch.no_grad():
-            out = render_view(self.g, view.camera, self.g.sh_degree, torch.zeros(3), "auto", channels=self.g.params["lang"])
-        lang = out.channels.numpy()  # [H, W, 9]
-        maps = {
-            level: rel.relevancy(autoencoder.decode(self.ae.model, lang[..., 3 * i : 3 * i + 3]), query, negatives)
-            for i, level in enumerate(LEVELS)
-        }
+        maps = {level: rel.relevancy(f, query, negatives) for level, f in self._decoded(name).items()}
         return maps, view.image.numpy().astype(np.float64)
+
+    def _decoded(self, name: str) -> dict[str, np.ndarray]:
+        """level -> [H, W, D] decoded features of the view, kept for the next call: evaluate asks every category
+        of a view in turn, and the render and decode do not depend on the text."""
+        if self._last is None or self._last[0] != name:
+            view = self.views[name]
+            with torch.no_grad():
+                out = render_view(self.g, view.camera, self.g.sh_degree, torch.zeros(3), "auto", channels=self.g.params["lang"])
+            lang = out.channels.numpy()  # [H, W, 9]
+            self._last = (name, {level: autoencoder.decode(self.ae.model, lang[..., 3 * i : 3 * i + 3]) for i, level in enumerate(LEVELS)})
+        return self._last[1]
 
 
 def open_maps(source: str, scene_path: Path, scene: scene_format.Scene, names: set[str], hcam: Path | None = None,
