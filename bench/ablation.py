@@ -9,7 +9,8 @@ gt/scene.json --labels gt/labels --source field` prints the same figures):
 - 3D: per category, the Gaussians its colour query selects (field.answer: query3d's level rule and threshold)
   against the ground-truth labelled surface points (gt/points.ply): precision and recall within tau (0.05 world
   units), F-score, and the floater share (selected Gaussians farther than tau from that category's surface =
-  1 - precision); the mean over categories;
+  1 - precision); the mean over categories; and what the floaters are (floater_kinds): inside an object of
+  the category, in the air, or on another surface;
 - 2D: the rendered field (latents rendered at the labelled views, decoded per pixel) with LangSplat's protocol
   (smooth, best level, min-max normalise, 0.4) against the ground-truth category masks: mIoU and LERF
   localisation accuracy;
@@ -35,6 +36,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import torch
 from scipy.spatial import cKDTree
 
@@ -49,6 +51,7 @@ from langsurf.training.loop import CheckpointMismatch, TrainPaths, run_stage
 from langsurf.training.stage2 import Stage2, Stage2Config
 from langsurf.training.stage3 import Stage3, Stage3Config
 from langsurf.scene_folder import load_views, read_scene, split_views
+from langsurf.synth.layout import SynthConfig, make_layout
 
 TAU = q3.TAU  # world units (metres in the synthetic scenes)
 VARIANTS = {
@@ -57,6 +60,7 @@ VARIANTS = {
     "no-sg": {"grouping": False},
     "no-s3d": {"spatial": False},
     "baseline-langsplat": {"baseline": "langsplat"},
+    "langsplat-lift": {"baseline": "langsplat", "latent_init": "lift"},  # LangSplat's recipe from lifted latents
     "no-hcam": {},  # the full recipe on LangSplat's crop-pooled features
 }
 
@@ -141,22 +145,34 @@ def evaluate(ply_path: Path, data: Path, autoencoder: Path, threshold: float) ->
             "2d": {"miou": o["miou"], "loc_acc": o["loc_acc"]}}  # fmt: skip
 
 
-def floaters_off_surfaces(ply_path: Path, data: Path, autoencoder: Path, threshold: float) -> dict:
-    """Of each category's selected Gaussians: the share farther than tau from its own category's surface (the
-    floater share), and the share farther than tau from every ground-truth surface (off any surface: in the air)."""
+def floater_kinds(ply_path: Path, data: Path, autoencoder: Path, threshold: float) -> dict:
+    """What each category's floaters are (means over the categories of shares of its selected Gaussians):
+    - "floaters": farther than tau from the category's own surface (the issue's floater share);
+    - "inside": of those, inside one of the category's objects by more than tau (signed distance to the solids of
+      synth's layout, Open3D); stage-1 Gaussians behind a silhouette, which both recipes share;
+    - "off_every_surface": the rest that are farther than tau from every ground-truth surface (in the air);
+    - "other_surface": the rest that sit within tau of another object or the room: a wrong label."""
     meta = json.loads((data / "gt" / "scene.json").read_text())
+    layout = make_layout(SynthConfig(**meta["config"]))
     pts = read_points(data / "gt" / "points.ply")
     xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)
     everywhere = cKDTree(xyz)
     fld = read_field(data, ply_path, autoencoder)
-    own, air = [], []
+    shares: dict[str, list[float]] = {"floaters": [], "inside": [], "off_every_surface": [], "other_surface": []}
     for k, cat in enumerate(meta["categories"]):
         means = fld.gaussians.means[answer(fld, cat, threshold).mask]
         if len(means) == 0:
             continue
-        own.append(float((cKDTree(xyz[pts["label"] == k]).query(means)[0] > TAU).mean()))
-        air.append(float((everywhere.query(means)[0] > TAU).mean()))
-    return {"floaters": float(np.mean(own)), "off_every_surface": float(np.mean(air))}
+        solids = o3d.t.geometry.RaycastingScene()
+        for surface in layout.surfaces:
+            if surface.instance >= 0 and layout.instances[surface.instance].category_id == k:
+                solids.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(surface.mesh))
+        floater = cKDTree(xyz[pts["label"] == k]).query(means)[0] > TAU
+        inside = floater & (solids.compute_signed_distance(o3d.core.Tensor(means, dtype=o3d.core.float32)).numpy() < -TAU)
+        air = floater & ~inside & (everywhere.query(means)[0] > TAU)
+        for name, mask in (("floaters", floater), ("inside", inside), ("off_every_surface", air), ("other_surface", floater & ~inside & ~air)):
+            shares[name].append(float(mask.mean()))
+    return {name: float(np.mean(v)) for name, v in shares.items()}
 
 
 def evaluate_geometry(ply: Path, data: Path) -> dict:
@@ -231,7 +247,8 @@ def run_seed(seed: int, args: argparse.Namespace) -> dict:
         where = prepare_crop(data) if variant == "no-hcam" else data
         ply_path, timing = train_stage2(where, variant, args.stage2_iterations)
         row = {"train": timing, **evaluate(ply_path, data, where / "autoencoder.h5", args.threshold)}
-        row["3d"]["off_every_surface"] = floaters_off_surfaces(ply_path, data, where / "autoencoder.h5", args.threshold)["off_every_surface"]
+        kinds = floater_kinds(ply_path, data, where / "autoencoder.h5", args.threshold)
+        row["3d"].update({k: v for k, v in kinds.items() if k != "floaters"})
         if variant in ("full", "no-geo"):
             row["geometry"] = evaluate_geometry(ply_path, data)
         if variant == "full" and not args.no_stage3:
@@ -243,11 +260,11 @@ def run_seed(seed: int, args: argparse.Namespace) -> dict:
 
 
 def print_table(results: list[dict]) -> None:
-    print(f"\n{'seed':>4} {'variant':<20} {'F3D':>6} {'prec':>6} {'rec':>6} {'float':>6} {'air':>6} {'mIoU':>6} {'loc':>6} {'s2 s':>7}")
+    print(f"\n{'seed':>4} {'variant':<20} {'F3D':>6} {'prec':>6} {'rec':>6} {'float':>6} {'inside':>6} {'air':>6} {'other':>6} {'mIoU':>6} {'loc':>6} {'s2 s':>7}")
     for r in results:
         for name, row in r["variants"].items():
             d3, d2 = row["3d"], row["2d"]
-            print(f"{r['seed']:>4} {name:<20} {d3['f']:6.3f} {d3['precision']:6.3f} {d3['recall']:6.3f} {d3['floaters']:6.3f} {d3['off_every_surface']:6.3f} "
+            print(f"{r['seed']:>4} {name:<20} {d3['f']:6.3f} {d3['precision']:6.3f} {d3['recall']:6.3f} {d3['floaters']:6.3f} {d3['inside']:6.3f} {d3['off_every_surface']:6.3f} {d3['other_surface']:6.3f} "
                   f"{d2['miou']:6.3f} {d2['loc_acc']:6.3f} {row['train']['seconds']:7.1f}")
     print(f"\n{'seed':>4} {'model':<20} {'normal deg':>10} {'depth err':>10}")
     for r in results:

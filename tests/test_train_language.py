@@ -246,3 +246,34 @@ def test_stage_2_and_3_options_out_of_range_are_one_line(tmp_path: Path, monkeyp
     code, _, err = langsurf(monkeypatch, capsys, "train", str(tmp_path), "--stage", str(stage), option, value)
     assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_lift_latents_is_each_gaussians_weighted_mean_of_the_latents_it_renders_onto() -> None:
+    """Three small Gaussians before a 64x48 camera: one in the left half, one in the right half, one off-screen.
+    Level s has segment A on the left and B on the right, level m one segment C over the image, level l none.
+    The left one lifts to A (s) and C (m), the right one to B and C, the unseen one and level l to zeros."""
+    from langsurf.scene_folder import View
+    from langsurf.splat.gaussians import Gaussians
+    from langsurf.splat.rasterize import RenderCamera
+    from langsurf.training.segments import Segments
+    from langsurf.training.stage2 import lift_latents
+
+    w, h = 64, 48
+    means = torch.tensor([[-0.5, 0.0, 3.0], [0.5, 0.0, 3.0], [9.0, 0.0, 3.0]])
+    g = Gaussians.from_tensors({
+        "means": means, "log_scales": torch.full((3, 3), float(np.log(0.05))), "quats": torch.tensor([[1.0, 0, 0, 0]] * 3),
+        "opacity_logits": torch.full((3,), 2.0), "sh_dc": torch.rand(3, 1, 3), "sh_rest": torch.zeros(3, 0, 3),
+    }, 0)  # fmt: skip
+    camera = RenderCamera(torch.eye(4), torch.tensor([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]]), w, h)
+    a, b, c = torch.tensor([1.0, 0, 0]), torch.tensor([0, 1.0, 0]), torch.tensor([0, 0, 1.0])
+    halves = torch.zeros(h, w, dtype=torch.int64)
+    halves[:, w // 2 :] = 1
+    seg = Segments(
+        seg={"s": halves, "m": torch.zeros(h, w, dtype=torch.int64), "l": torch.full((h, w), -1, dtype=torch.int64)},
+        latents={"s": torch.stack([a, b]), "m": c[None], "l": torch.zeros(0, 3)},
+    )
+    lang = lift_latents(g, [View("v", camera, torch.zeros(h, w, 3))], {"v": seg}, torch.zeros(3), "auto")
+    assert lang.shape == (3, 9)
+    torch.testing.assert_close(lang[0], torch.cat([a, c, torch.zeros(3)]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(lang[1], torch.cat([b, c, torch.zeros(3)]), atol=1e-5, rtol=0)
+    assert torch.all(lang[2] == 0)

@@ -51,7 +51,8 @@ def train(
     no_geo: Annotated[bool, typer.Option("--no-geo", help="Stage 2 ablation: without L_geo (PGSR's normal-depth, multi-view geometric and photometric terms).")] = False,
     no_sg: Annotated[bool, typer.Option("--no-sg", help="Stage 2 ablation: without L_sg (semantic grouping).")] = False,
     no_s3d: Annotated[bool, typer.Option("--no-s3d", help="Stage 2 ablation: without L_s3d (KL to the nearest Gaussians).")] = False,
-    lr_lang: Annotated[float, typer.Option("--lr-lang", help="Stage 2: learning rate of the language latents (LangSplat: 0.0025 over 30k GPU iterations; higher for the CPU's shorter run).")] = _D2.lr_lang,
+    latent_init: Annotated[Optional[str], typer.Option("--latent-init", help="Stage 2: how the latents start. lift: each Gaussian at the blend-weighted mean of the HCAM latents of the pixels it renders onto (fewer wrong labels in 3D); zeros: LangSplat's start. Default: lift, zeros with --baseline langsplat.")] = None,
+    lr_lang: Annotated[Optional[float], typer.Option("--lr-lang", help="Stage 2: learning rate of the language latents. Default: 0.001 from the lift; 0.01 from zeros (LangSplat: 0.0025 over 30k GPU iterations; higher for the CPU's shorter run).")] = None,
     latent_weight: Annotated[float, typer.Option("--latent-weight", min=0.0, help="Stage 2: weight of the L2 between rendered and HCAM latents, per level.")] = _D2.latent_weight,
     sg_weight: Annotated[float, typer.Option("--sg-weight", min=0.0, help="Stage 2: weight of L_sg = mean over masks of 2 Var(mask) (the pairwise squared distances through the mask means).")] = _D2.grouping_weight,
     s3d_weight: Annotated[float, typer.Option("--s3d-weight", min=0.0, help="Stage 2: weight of L_s3d.")] = _D2.spatial_weight,
@@ -83,7 +84,7 @@ def train(
     config: TrainConfig | Stage2Config | Stage3Config
     if stage == 2:
         config = Stage2Config(
-            **common, baseline=baseline, geometry=not no_geo, grouping=not no_sg, spatial=not no_s3d, lr_lang=lr_lang,
+            **common, baseline=baseline, geometry=not no_geo, grouping=not no_sg, spatial=not no_s3d, latent_init=latent_init, lr_lang=lr_lang,
             latent_weight=latent_weight, grouping_weight=sg_weight, spatial_weight=s3d_weight, knn=knn, knn_every=knn_every,
             temperature=temperature, normal_weight=normal_weight, geo_weight=geo_weight, ncc_weight=ncc_weight,
         )

@@ -1,7 +1,7 @@
 """Stage 2: the language-embedded surface field (LangSurf's step 2), from stage1.ply, hcam.h5 and autoencoder.h5.
 
-Each Gaussian gets a language latent per level s, m, l (params["lang"] [N, 9], the levels side by side, zeros at
-first), rendered in the same pass as colour, depth and normals. Per iteration, on one training view:
+Each Gaussian gets a language latent per level s, m, l (params["lang"] [N, 9], the levels side by side), rendered
+with the colour, depth and normals. Per iteration, on one training view:
 
     L = 0.8 L1 + 0.2 (1 - SSIM) + 100 L_flat                      stage 1's terms, so the geometry keeps improving
       + w_lat  Σ_levels mean_{v with a segment} ||F(v) - H(v)||²  the HCAM latent of the segment under each pixel
@@ -21,6 +21,23 @@ The neighbour view of an iteration is drawn from the view's PGSR neighbours (up 
 and a distance band) by a generator seeded with (seed, iteration), so a resumed run draws the same. Stage 2
 does not densify: the Gaussian set of stage 1 is kept (PGSR densifies on; on a CPU the extra Gaussians cost
 time per iteration for little).
+
+Initial latents (`latent_init`). "lift": each Gaussian starts at the blend-weighted mean of the HCAM latents of
+the pixels it renders onto over the training views (`lift_latents`: one render per view; 1.3 s at 77k Gaussians and
+21 views), the minimiser of sum_p w_i(p) ||f_i - H(p)||^2 per Gaussian. "zeros": LangSplat's start. From zeros,
+the rendered-latent loss also teaches Gaussians that contribute little to a pixel a latent that corrects the blend
+of those in front (a "compensation" latent, often of another category: Adam moves a Gaussian with tiny gradients
+as far as any), and such Gaussians answer that category's query in 3D. Measured on bench/ablation.py's seed-1 scene
+(840 iterations; "wrong surface" = share of a query's selection within tau of another object or the room):
+
+    start, lr_lang          3D F   floaters  wrong surface  2D mIoU
+    zeros, 0.01             0.944  0.063     0.029          0.947
+    lift, no training       0.970  0.033     0.0005         0.947
+    lift, 0.01              0.935  0.081     0.044          0.946
+    lift, 0.001 (default)   0.964  0.036     0.003          0.948
+
+So from the lift the latents train at lr 0.001. The paper does not say how the latents start; the langsplat
+baseline keeps zeros and 0.01.
 
 Ablations (the paper's table) are options of the same code: `geometry=False` (w/o L_geo), `grouping=False`
 (w/o L_sg), `spatial=False` (w/o L_s3d), `baseline="langsplat"`: LangSplat's recipe, the stage-1 geometry and
@@ -45,9 +62,11 @@ from langsurf.splat.gaussians import Gaussians
 from langsurf.splat.rasterize import RenderOutput, rasterize
 from langsurf.training.common import background_tensor, load_training_views, render_view
 from langsurf.training.loop import Setup, TrainPaths
-from langsurf.training.segments import LANG_WIDTH, LATENT, read_language_inputs, read_previous_stage
+from langsurf.training.segments import LANG_WIDTH, LATENT, Segments, read_language_inputs, read_previous_stage
 
 BASELINES = ("langsurf", "langsplat")
+LATENT_INITS = ("lift", "zeros")
+LR_LANG_FROM_ZEROS, LR_LANG_FROM_LIFT = 0.01, 0.001
 GEOMETRY_PARAMS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
 
 
@@ -74,8 +93,11 @@ class Stage2Config:
     lr_quats: float = 0.001
     lr_opacity: float = 0.05
     lr_sh: float = 0.0025  # DC; the higher coefficients get lr_sh / 20
+    latent_init: str | None = None  # lift | zeros; None: lift, and zeros for the langsplat baseline (module docstring)
     language_moves_geometry: bool = False  # True: the semantic losses' gradients also reach the geometry (one pass)
-    lr_lang: float = 0.01  # LangSplat: 0.0025 over 30k GPU iterations; 4x for the CPU's ~1500
+    # None: 0.01 from zeros (LangSplat: 0.0025 over 30k GPU iterations; 4x for the CPU's ~1500), 0.001 from the lift,
+    # which starts near the optimum (module docstring)
+    lr_lang: float | None = None
     l1_weight: float = 0.8
     ssim_weight: float = 0.2
     flatten_weight: float = 100.0
@@ -118,7 +140,13 @@ class Stage2Config:
     def resolve(self, n_train: int) -> "Stage2Config":
         if self.baseline not in BASELINES:
             raise LangsurfError(f"--baseline must be one of {', '.join(BASELINES)}, got {self.baseline!r}")
-        return dataclasses.replace(self, iterations=self.iterations or int(min(2000, max(600, 40 * n_train))))
+        if self.latent_init not in (None, *LATENT_INITS):
+            raise LangsurfError(f"--latent-init must be one of {', '.join(LATENT_INITS)}, got {self.latent_init!r}")
+        init = self.latent_init or ("zeros" if self.langsplat else "lift")
+        return dataclasses.replace(
+            self, iterations=self.iterations or int(min(2000, max(600, 40 * n_train))),
+            latent_init=init, lr_lang=self.lr_lang or (LR_LANG_FROM_LIFT if init == "lift" else LR_LANG_FROM_ZEROS),
+        )
 
     @property
     def langsplat(self) -> bool:
@@ -172,11 +200,16 @@ class Stage2:
 
     def init_gaussians(self) -> Gaussians:
         g = self.previous
-        g.add_feature("lang", torch.zeros(len(g), LANG_WIDTH))
+        if self.config.latent_init == "lift":
+            lang = lift_latents(g, self.train_views, self.language.segments, self.background, self.config.backend)
+        else:
+            lang = torch.zeros(len(g), LANG_WIDTH)
+        g.add_feature("lang", lang)
         return g
 
     def learning_rates(self) -> dict[str, float]:
         c = self.config
+        assert c.lr_lang is not None  # resolved in setup
         lrs = {"lang": c.lr_lang}
         if not c.langsplat:
             lrs.update(means=c.lr_means * self.extent, log_scales=c.lr_scales, quats=c.lr_quats,
@@ -270,3 +303,28 @@ class Stage2:
             )
             terms["mv_ncc"] = c.ncc_weight * ncc
         return terms
+
+
+def lift_latents(
+    g: Gaussians, views: list[View], segments: dict[str, Segments], background: Tensor, backend: str
+) -> Tensor:  # [N, 9]
+    """Per Gaussian and level, the mean of the HCAM latents under the pixels it renders onto, weighted by its blend
+    weight there, over `views` (zeros for a Gaussian no segment pixel sees). Both sums come from the gradient of
+    one render per view: d/dc_i sum_p F(p) T(p) = sum_p w_i(p) T(p) for rendered channels F = sum_i w_i (c_i + 1)."""
+    n = len(g)
+    sums = torch.zeros(n, 2 * LANG_WIDTH)  # [sum w * latent | sum w] per level and channel
+    for view in views:
+        seg = segments[view.name]
+        probes = torch.zeros(view.camera.height, view.camera.width, 2 * LANG_WIDTH)  # [latent under the pixel | 1 where a segment]
+        for i, level in enumerate(LEVELS):
+            ids = seg.seg[level]
+            covered = ids >= 0
+            probes[..., i * LATENT : (i + 1) * LATENT][covered] = seg.latents[level][ids[covered]]
+            probes[..., LANG_WIDTH + i * LATENT : LANG_WIDTH + (i + 1) * LATENT][covered] = 1.0
+        c = torch.zeros(n, 2 * LANG_WIDTH, requires_grad=True)
+        with torch.enable_grad():
+            rendered = rasterize(g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.sh[:, :1].detach(),
+                                 view.camera, channels=c + 1.0, background=background, sh_degree=0, backend=backend).channels  # fmt: skip
+            sums += torch.autograd.grad((rendered * probes).sum(), c)[0]
+    weighted, weight = sums[:, :LANG_WIDTH], sums[:, LANG_WIDTH:]
+    return torch.where(weight > 1e-6, weighted / weight.clamp_min(1e-6), torch.zeros_like(weighted))
