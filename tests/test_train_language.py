@@ -235,6 +235,7 @@ def test_cli_stage2_stage3_and_field_query_end_to_end(scene: Path, tmp_path: Pat
     (2, "--knn", "0", "Invalid value for '--knn'"),
     (2, "--temperature", "0", "--temperature 0.0: must be > 0"),
     (2, "--lr-lang", "-1", "--lr-lang -1.0: must be > 0"),
+    (2, "--latent-init", "random", "--latent-init must be one of lift, zeros, got 'random'"),
     (2, "--sg-weight", "-1", "Invalid value for '--sg-weight'"),
     (3, "--dmin", "-1", "--dmin -1.0: must be > 0"),
     (3, "--ins-width", "0", "Invalid value for '--ins-width'"),

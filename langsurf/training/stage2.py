@@ -136,12 +136,12 @@ class Stage2Config:
                               ("lr_means_final", self.lr_means_final), ("lr_scales", self.lr_scales), ("lr_quats", self.lr_quats),
                               ("lr_opacity", self.lr_opacity), ("lr_sh", self.lr_sh)):
             check_range(option, value, 0, above=True)
+        if self.latent_init not in (None, *LATENT_INITS):
+            raise LangsurfError(f"--latent-init must be one of {', '.join(LATENT_INITS)}, got {self.latent_init!r}")
 
     def resolve(self, n_train: int) -> "Stage2Config":
         if self.baseline not in BASELINES:
             raise LangsurfError(f"--baseline must be one of {', '.join(BASELINES)}, got {self.baseline!r}")
-        if self.latent_init not in (None, *LATENT_INITS):
-            raise LangsurfError(f"--latent-init must be one of {', '.join(LATENT_INITS)}, got {self.latent_init!r}")
         init = self.latent_init or ("zeros" if self.langsplat else "lift")
         return dataclasses.replace(
             self, iterations=self.iterations or int(min(2000, max(600, 40 * n_train))),
