@@ -61,6 +61,10 @@ VARIANTS = {
     "no-s3d": {"spatial": False},
     "baseline-langsplat": {"baseline": "langsplat"},
     "langsplat-lift": {"baseline": "langsplat", "latent_init": "lift"},  # LangSplat's recipe from lifted latents
+    # the latents' start (training/stage2.py's table): the full recipe from zeros, lifted without training, lifted at 0.01
+    "zeros-start": {"latent_init": "zeros"},
+    "lift-only": {"iterations": 1},
+    "lift-lr-0.01": {"lr_lang": 0.01},
     "no-hcam": {},  # the full recipe on LangSplat's crop-pooled features
 }
 
@@ -114,7 +118,7 @@ def train(spec, paths: TrainPaths):
 
 def train_stage2(data: Path, variant: str, iterations: int | None) -> tuple[Path, dict]:
     out = data / f"stage2_{variant}.ply"
-    cfg = Stage2Config(iterations=iterations, **VARIANTS[variant])
+    cfg = Stage2Config(**{"iterations": iterations, **VARIANTS[variant]})
     r = train(Stage2(cfg), TrainPaths(data / "scene.h5", out, previous=data / "stage1.ply"))
     return out, {"seconds": r.seconds, "cpu_seconds": r.cpu_seconds, "iterations": r.iterations, "gaussians": r.gaussians,
                  "ms_per_iteration": {k: 1000 * v for k, v in r.timing.items()}, "up_to_date": r.up_to_date}
