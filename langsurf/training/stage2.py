@@ -28,13 +28,14 @@ the pixels it renders onto over the training views (`lift_latents`: one render p
 the rendered-latent loss also teaches Gaussians that contribute little to a pixel a latent that corrects the blend
 of those in front (a "compensation" latent, often of another category: Adam moves a Gaussian with tiny gradients
 as far as any), and such Gaussians answer that category's query in 3D. Measured on bench/ablation.py's seed-1 scene
-(840 iterations; "wrong surface" = share of a query's selection within tau of another object or the room):
+(840 iterations; "wrong surface" = share of a query's selection within tau of another object or the room;
+variants zeros-start, lift-only, lift-lr-0.01, full):
 
     start, lr_lang          3D F   floaters  wrong surface  2D mIoU
     zeros, 0.01             0.944  0.063     0.029          0.947
-    lift, no training       0.970  0.033     0.0005         0.947
+    lift, no training       0.970  0.033     0.001          0.948
     lift, 0.01              0.935  0.081     0.044          0.946
-    lift, 0.001 (default)   0.964  0.036     0.003          0.948
+    lift, 0.001 (default)   0.964  0.037     0.003          0.948
 
 So from the lift the latents train at lr 0.001. The paper does not say how the latents start; the langsplat
 baseline keeps zeros and 0.01.
