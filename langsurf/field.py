@@ -54,9 +54,9 @@ def field_ply(data: Path, ply: Path | None, stages: tuple[int, ...] = (3, 2)) ->
     """The PLY named, else the newest of DATA/stage<N>.ply for N in `stages`."""
     if ply is not None:
         return scene_folder.require(ply, f"`langsurf train --stage {stages[-1]}`")
-    for stage in stages:
-        if (data / scene_folder.stage_ply(stage)).is_file():
-            return data / scene_folder.stage_ply(stage)
+    newest = scene_folder.newest_stage_ply(data, stages)
+    if newest is not None:
+        return newest
     names = " or ".join(scene_folder.stage_ply(s) for s in stages)
     raise LangsurfError(f"{data}: has no {names}; run `langsurf train {data} --stage {stages[-1]}` first (or give --ply)")
 

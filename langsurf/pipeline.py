@@ -169,8 +169,8 @@ def _query(c: _Context) -> tuple[bool, dict[str, Any]]:
         return {"texts": answers}
 
     # with a stage-2/3 PLY the maps come from the field (query's --source auto), so it is an input too
-    field_inputs = [p for p in (c.data / scene_folder.stage_ply(n) for n in (3, 2)) if p.is_file()][:1]
-    inputs = [c.scene, hcam, *field_inputs, *([c.data / scene_folder.AUTOENCODER] if field_inputs else [])]
+    lang_ply = scene_folder.newest_stage_ply(c.data)
+    inputs = [c.scene, hcam, *([lang_ply, c.data / scene_folder.AUTOENCODER] if lang_ply else [])]
     return c.keyed("query", inputs, {"texts": texts, **dataclasses.asdict(base)}, work)
 
 

@@ -33,6 +33,9 @@ SOURCES = ("auto", "field", "hcam")  # auto: the field when a stage-2/3 PLY is p
 class SegmentMaps:
     """Relevancy from hcam.h5: each segment's feature painted into its level's map, at hcam.h5's map size."""
 
+    name = "hcam"
+    interpolation = cv2.INTER_NEAREST  # to resize a map: segment maps stay painted segments
+
     def __init__(self, scene_path: Path, scene: scene_format.Scene, hcam_path: Path, names: set[str]) -> None:
         data = scene_path.parent
         scene_folder.require(hcam_path, f"`langsurf extract-hcam {data}`")
@@ -53,6 +56,9 @@ class SegmentMaps:
 
 class FieldMaps:
     """Relevancy from the language field: the PLY's latents rendered at the view (training size), decoded per level."""
+
+    name = "field"
+    interpolation = cv2.INTER_LINEAR  # to resize a map: a rendered map is smooth
 
     def __init__(self, scene_path: Path, scene: scene_format.Scene, ply: Path | None, autoencoder_path: Path | None = None) -> None:
         data = scene_path.parent
@@ -96,7 +102,7 @@ def open_maps(source: str, scene_path: Path, scene: scene_format.Scene, names: s
     if source not in SOURCES:
         raise LangsurfError(f"--source {source!r}: must be one of {', '.join(SOURCES)}")
     data = scene_path.parent
-    ply = ply or next((p for p in (data / scene_folder.stage_ply(n) for n in (3, 2)) if p.is_file()), None)
+    ply = ply or scene_folder.newest_stage_ply(data)
     if source == "field" or (source == "auto" and ply is not None):
         return FieldMaps(scene_path, scene, ply, autoencoder_path)
     return SegmentMaps(scene_path, scene, hcam or data / scene_folder.HCAM, names)

@@ -42,6 +42,11 @@ def stage_ply(stage: int) -> str:
     return f"stage{stage}.ply"
 
 
+def newest_stage_ply(data: Path, stages: tuple[int, ...] = (3, 2)) -> Path | None:
+    """The first of DATA/stage<N>.ply for N in `stages` (newest first) that exists, else None."""
+    return next((p for p in (data / stage_ply(n) for n in stages) if p.is_file()), None)
+
+
 def stage_checkpoint(stage: int) -> str:
     return f"stage{stage}.ckpt"
 

@@ -162,9 +162,7 @@ def evaluate_2d(paths: EvaluatePaths, config: EvaluateConfig) -> list[dict[str, 
         for cat, (gt, boxes) in cats.items():
             maps, _ = source.maps(name, encoder.encode_text(cat), negatives)
             map_width = next(iter(maps.values())).shape[1]
-            # to the label's size: hcam's segment maps by nearest pixel (as painting resized segments), the field's linearly
-            interpolation = cv2.INTER_LINEAR if isinstance(source, relevancy_maps.FieldMaps) else cv2.INTER_NEAREST
-            maps = {lv: m if m.shape == (height, width) else cv2.resize(m, (width, height), interpolation=interpolation) for lv, m in maps.items()}
+            maps = {lv: m if m.shape == (height, width) else cv2.resize(m, (width, height), interpolation=source.interpolation) for lv, m in maps.items()}
             pred, level = rel.predict_mask(maps, max(1, round(config.smooth_size * width / map_width)))
             hit = rel.localisation_hit(maps[level], boxes, LOCALISATION_BOX)
             scores.setdefault(cat, []).append((rel.iou(pred, gt), hit))

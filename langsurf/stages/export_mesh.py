@@ -76,10 +76,9 @@ class ExportMeshResult:
 
 def newest_stage_ply(data: Path) -> Path:
     """DATA/stage3.ply, else stage2.ply, else stage1.ply; a LangsurfError when there is none."""
-    for stage in STAGES_NEWEST_FIRST:
-        path = data / scene_folder.stage_ply(stage)
-        if path.is_file():
-            return path
+    path = scene_folder.newest_stage_ply(data, STAGES_NEWEST_FIRST)
+    if path is not None:
+        return path
     raise LangsurfError(f"{data / scene_folder.stage_ply(1)}: not found; run `langsurf train {data} --stage 1` first")
 
 

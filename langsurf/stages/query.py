@@ -112,7 +112,6 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     if not selected:
         raise LangsurfError(f"--views {config.views!r}: selects no view of {paths.scene} (use --views all)")
     source = relevancy_maps.open_maps(config.source, paths.scene, scene, {img.name for _, img in selected}, paths.hcam, paths.gaussians, paths.autoencoder)
-    use_field = isinstance(source, relevancy_maps.FieldMaps)
     try:
         encoder = make_encoder(source.encoder)
     except LangsurfError as e:
@@ -124,7 +123,7 @@ def run_query(paths: QueryPaths, config: QueryConfig, progress: Progress = no_pr
     own_folder = _check_folder(paths.heatmaps, config.force)
     check_writable(paths.heatmaps)
 
-    result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0, "field" if use_field else "hcam")
+    result = QueryResult(paths.heatmaps, config.text, source.encoder, 0, 0, source.name)
     written: list[str] = []
     try:
         for k, (split, view) in enumerate(selected):

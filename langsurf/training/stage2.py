@@ -60,7 +60,7 @@ from langsurf.models.base import LEVELS
 from langsurf.scene_folder import View
 from langsurf.splat import geometry, losses, semantic
 from langsurf.splat.gaussians import Gaussians
-from langsurf.splat.rasterize import RenderOutput, rasterize
+from langsurf.splat.rasterize import RenderCamera, RenderOutput, rasterize
 from langsurf.training.common import background_tensor, load_training_views, render_view
 from langsurf.training.loop import Setup, TrainPaths
 from langsurf.training.segments import LANG_WIDTH, LATENT, Segments, read_language_inputs, read_previous_stage
@@ -234,9 +234,8 @@ class Stage2:
         out = render_view(g, view.camera, g.sh_degree, self.background, c.backend)
         # The latents' own pass over the detached geometry: the semantic losses train the latents only, and the
         # geometry follows RGB and PGSR (module docstring).
-        lang = rasterize(g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.sh[:, :1].detach(), view.camera,
-                         channels=g.params["lang"], background=self.background, sh_degree=0, backend=c.backend)  # fmt: skip
-        return dataclasses.replace(out, channels=lang.channels)
+        lang = channels_over_detached_geometry(g, view.camera, g.params["lang"], self.background, c.backend)
+        return dataclasses.replace(out, channels=lang)
 
     def loss(self, g: Gaussians, view: View, out: RenderOutput, iteration: int) -> Tensor:
         c = self.config
@@ -306,6 +305,12 @@ class Stage2:
         return terms
 
 
+def channels_over_detached_geometry(g: Gaussians, camera: RenderCamera, channels: Tensor, background: Tensor, backend: str) -> Tensor:
+    """[H, W, C] per-Gaussian `channels` [N, C] rendered with `g`'s geometry held fixed: gradients reach only them."""
+    return rasterize(g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.sh[:, :1].detach(), camera,
+                     channels=channels, background=background, sh_degree=0, backend=backend).channels  # fmt: skip
+
+
 def lift_latents(
     g: Gaussians, views: list[View], segments: dict[str, Segments], background: Tensor, backend: str
 ) -> Tensor:  # [N, 9]
@@ -324,8 +329,7 @@ def lift_latents(
             probes[..., LANG_WIDTH + i * LATENT : LANG_WIDTH + (i + 1) * LATENT][covered] = 1.0
         c = torch.zeros(n, 2 * LANG_WIDTH, requires_grad=True)
         with torch.enable_grad():
-            rendered = rasterize(g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), g.sh[:, :1].detach(),
-                                 view.camera, channels=c + 1.0, background=background, sh_degree=0, backend=backend).channels  # fmt: skip
+            rendered = channels_over_detached_geometry(g, view.camera, c + 1.0, background, backend)
             sums += torch.autograd.grad((rendered * probes).sum(), c)[0]
     weighted, weight = sums[:, :LANG_WIDTH], sums[:, LANG_WIDTH:]
     return torch.where(weight > 1e-6, weighted / weight.clamp_min(1e-6), torch.zeros_like(weighted))
